@@ -1,0 +1,94 @@
+"""The topic contract of the DeepForge graph: names, types and QoS (one source of truth).
+
+Names are relative (``press/events``), so every node of one press runs in a namespace
+(``/press1/press/events``); ``/clock`` and ``/diagnostics`` are absolute, as in every ROS graph.
+QoS is plain data here; ``deepforge_ros.nodes.qos`` turns it into rclpy profiles and the bag
+writer into rosbag2's ``offered_qos_profiles``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """A QoS profile as data (history is always KEEP_LAST)."""
+
+    reliability: str  # "reliable" or "best_effort"
+    durability: str  # "volatile" or "transient_local"
+    depth: int
+    deadline_s: float | None = None  # publisher's promised period; None = infinite
+
+    def __post_init__(self) -> None:
+        if self.reliability not in ("reliable", "best_effort"):
+            raise ValueError(f"reliability must be reliable or best_effort: {self.reliability}")
+        if self.durability not in ("volatile", "transient_local"):
+            raise ValueError(f"durability must be volatile or transient_local: {self.durability}")
+        if self.depth < 1:
+            raise ValueError(f"depth must be >= 1, got {self.depth}")
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic of the graph."""
+
+    name: str  # relative unless it starts with "/"
+    type: str  # "pkg/msg/Type"
+    qos: QosSpec
+    description: str
+
+
+SENSOR_DATA = QosSpec("best_effort", "volatile", 5)
+RELIABLE = QosSpec("reliable", "volatile", 10)
+LATCHED_EVENTS = QosSpec("reliable", "transient_local", 50)
+# The press expects a command per stroke; the deadline (wall time) lets it see a silent MPC.
+COMMANDS = QosSpec("reliable", "volatile", 10, deadline_s=30.0)
+CLOCK_QOS = QosSpec("best_effort", "volatile", 1)  # rclpy's ClockQoS
+
+IR_IMAGE = Topic("ir_camera/image", "sensor_msgs/msg/Image", SENSOR_DATA,
+                 "IR frames: 32FC1 in C, or 16UC1/mono16 raw counts (raw_scale, raw_offset)")
+PRESS_EVENTS = Topic("press/events", "deepforge_msgs/msg/PressEvent", LATCHED_EVENTS,
+                     "transport, stroke start/end, wait end, quench, abort")
+SURFACE_TEMPERATURE = Topic("deepforge/surface_temperature",
+                            "deepforge_msgs/msg/SurfaceTemperature", RELIABLE,
+                            "the 32-point contour extracted at each stroke start")
+FIELDS = Topic("deepforge/fields", "deepforge_msgs/msg/MicrostructureField", RELIABLE,
+               "the soft sensor's predicted six fields y_k")
+WAIT_TIME_CMD = Topic("press/wait_time_cmd", "deepforge_msgs/msg/WaitTimeCommand", COMMANDS,
+                      "the MPC's wait-time command wt_k with its plan")
+GROUND_TRUTH = Topic("plant/ground_truth/fields", "deepforge_msgs/msg/MicrostructureField",
+                     RELIABLE, "the FE plant's true fields y_k (simulation only)")
+GRAIN_SIZE_IMAGE = Topic("deepforge/grain_size_image", "sensor_msgs/msg/Image",
+                         QosSpec("best_effort", "volatile", 1),
+                         "predicted grain size as an rgb8 colour map (for Foxglove)")
+DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE,
+                    "inference and solve times, model id, fallbacks, stale inputs")
+CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", CLOCK_QOS,
+              "sim time of the press cell (plant node)")
+
+TOPICS: tuple[Topic, ...] = (IR_IMAGE, PRESS_EVENTS, SURFACE_TEMPERATURE, FIELDS, WAIT_TIME_CMD,
+                             GROUND_TRUTH, GRAIN_SIZE_IMAGE, DIAGNOSTICS, CLOCK)
+
+# Node names (the executables are <name>_node; see deepforge_ros/executables.py).
+PLANT_NODE = "plant"
+SOFT_SENSOR_NODE = "soft_sensor"
+MPC_NODE = "mpc"
+RECORDER_NODE = "recorder"
+
+
+def topic_by_name(name: str) -> Topic:
+    """The contract entry of a topic name (relative or absolute)."""
+    for topic in TOPICS:
+        if topic.name == name:
+            return topic
+    raise KeyError(f"{name!r} is not a topic of the DeepForge graph "
+                   f"({', '.join(t.name for t in TOPICS)})")
+
+
+def resolve(name: str, namespace: str) -> str:
+    """The absolute name of a topic in a namespace ("" or "/" = the root)."""
+    if name.startswith("/"):
+        return name
+    ns = namespace.strip("/")
+    return f"/{ns}/{name}" if ns else f"/{name}"

@@ -1,0 +1,188 @@
+"""What every DeepForge node shares: QoS from the topic contract, parameters declared with
+descriptors (defaults from ``config/deepforge.yaml``, validated at start and on every change),
+``/diagnostics`` and the Jazzy shutdown idiom."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import rclpy
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.topics import QosSpec, Topic
+
+DEFAULTS_FILE = Path(__file__).resolve().parents[1] / "config" / "deepforge.yaml"
+
+OK = DiagnosticStatus.OK
+WARN = DiagnosticStatus.WARN
+ERROR = DiagnosticStatus.ERROR
+STALE = DiagnosticStatus.STALE
+
+
+class ParameterError(ValueError):
+    """A parameter value the node refuses (at start: the node does not start)."""
+
+
+def qos_profile(spec: QosSpec) -> QoSProfile:
+    """The rclpy profile of a contract QoS."""
+    profile = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=spec.depth,
+        reliability=(ReliabilityPolicy.RELIABLE if spec.reliability == "reliable"
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if spec.durability == "transient_local"
+                    else DurabilityPolicy.VOLATILE))
+    if spec.deadline_s is not None:
+        profile.deadline = Duration(nanoseconds=int(spec.deadline_s * 1e9))
+    return profile
+
+
+def node_defaults(node_name: str, path: Path = DEFAULTS_FILE) -> dict[str, Any]:
+    """The defaults of one node from the shipped ROS parameter file (key ``/**/<node>``)."""
+    with open(path, encoding="utf-8") as handle:
+        content = yaml.safe_load(handle) or {}
+    section = content.get(f"/**/{node_name}")
+    if not isinstance(section, dict) or "ros__parameters" not in section:
+        raise ParameterError(f"{path}: no '/**/{node_name}: ros__parameters:' section")
+    return dict(section["ros__parameters"])
+
+
+Check = Callable[[Any], "str | None"]  # returns the reason a value is refused, or None
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: its description, optional numeric range and a check."""
+
+    name: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    check: Check | None = None
+    read_only: bool = False
+
+    def reason_refused(self, value: Any) -> str | None:
+        if self.low is not None or self.high is not None:
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                return f"{self.name} must be a number, got {value!r}"
+            if value != value:  # NaN
+                return f"{self.name} must not be NaN"
+            if self.low is not None and value < self.low:
+                return f"{self.name} = {value} is below its minimum {self.low}"
+            if self.high is not None and value > self.high:
+                return f"{self.name} = {value} is above its maximum {self.high}"
+        return self.check(value) if self.check else None
+
+    def descriptor(self, default: Any) -> ParameterDescriptor:
+        desc = ParameterDescriptor(name=self.name, description=self.description,
+                                   read_only=self.read_only)
+        if self.low is not None and self.high is not None:
+            if isinstance(default, int) and not isinstance(default, bool):
+                desc.integer_range = [IntegerRange(from_value=int(self.low),
+                                                   to_value=int(self.high), step=0)]
+            elif isinstance(default, float):
+                desc.floating_point_range = [FloatingPointRange(
+                    from_value=float(self.low), to_value=float(self.high), step=0.0)]
+        return desc
+
+
+def one_of(*choices: str) -> Check:
+    """A check that a string parameter is one of ``choices``."""
+    def check(value: Any) -> str | None:
+        return None if value in choices else f"must be one of {', '.join(choices)}: {value!r}"
+    return check
+
+
+class DeepForgeNode(Node):
+    """A node with validated parameters and a ``/diagnostics`` publisher."""
+
+    def __init__(self, name: str, params: Sequence[Param], **kwargs: Any) -> None:
+        super().__init__(name, **kwargs)
+        self._params = {p.name: p for p in params}
+        defaults = node_defaults(name)
+        missing = sorted(set(self._params) - set(defaults))
+        if missing:
+            raise ParameterError(f"{DEFAULTS_FILE}: no default for {', '.join(missing)}")
+        for p in params:
+            self.declare_parameter(p.name, defaults[p.name], p.descriptor(defaults[p.name]))
+        problems = [reason for p in params
+                    if (reason := p.reason_refused(self.get_parameter(p.name).value))]
+        if problems:
+            raise ParameterError("; ".join(problems))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._diagnostics = self.create_publisher(
+            DiagnosticArray, topics.DIAGNOSTICS.name, qos_profile(topics.DIAGNOSTICS.qos))
+
+    def param(self, name: str) -> Any:
+        return self.get_parameter(name).value
+
+    def _on_set_parameters(self, changed: list[Parameter]) -> SetParametersResult:
+        for parameter in changed:
+            spec = self._params.get(parameter.name)
+            if spec is None:
+                continue
+            reason = spec.reason_refused(parameter.value)
+            if reason:
+                self.get_logger().warning(f"parameter refused: {reason}")
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def publisher(self, topic: Topic, msg_type: Any) -> Any:
+        return self.create_publisher(msg_type, topic.name, qos_profile(topic.qos))
+
+    def subscription(self, topic: Topic, msg_type: Any, callback: Callable[[Any], None],
+                     name: str | None = None, raw: bool = False) -> Any:
+        return self.create_subscription(msg_type, name or topic.name, callback,
+                                        qos_profile(topic.qos), raw=raw)
+
+    def diagnose(self, level: int | bytes, message: str, values: dict[str, Any] | None = None,
+                 what: str = "") -> None:
+        """Publish one status on /diagnostics (name ``<node>: <what>``, hardware id the
+        namespace, i.e. the press)."""
+        status = DiagnosticStatus()
+        status.level = level if isinstance(level, bytes) else bytes([level])
+        status.name = f"{self.get_fully_qualified_name()}{': ' + what if what else ''}"
+        status.message = message
+        status.hardware_id = self.get_namespace()
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in (values or {}).items()]
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status]
+        self._diagnostics.publish(array)
+
+    def close(self) -> None:
+        """Hook: release resources before the node is destroyed (e.g. finalize a file)."""
+
+
+def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None) -> int:
+    """The Jazzy idiom: init, spin until Ctrl-C / SIGTERM / external shutdown, then clean up.
+    A refused parameter or a failed start is printed as one clear line and exits non-zero."""
+    rclpy.init(args=list(args) if args is not None else sys.argv)
+    node: DeepForgeNode | None = None
+    code = 0
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ParameterError, FileNotFoundError, ValueError) as error:
+        print(f"[{getattr(factory, '__name__', 'node')}] cannot start: {error}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
