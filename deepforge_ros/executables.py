@@ -4,4 +4,7 @@ and the tests. Plain data, importable without ROS."""
 
 EXECUTABLES: dict[str, str] = {
     "deepforge": "deepforge_ros.cli:main",
+    "plant_node": "sim_plant.plant_node:main",
+    "soft_sensor_node": "deepforge_ros.nodes.soft_sensor_node:main",
+    "mpc_node": "deepforge_ros.nodes.mpc_node:main",
 }

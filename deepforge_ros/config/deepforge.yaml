@@ -2,6 +2,65 @@
 # defaults from here, and `--ros-args --params-file` with the same layout overrides them).
 # `/**/<node>` matches the node in any namespace (one namespace per press).
 
+/**/plant:
+  ros__parameters:
+    mode: realtime            # realtime (sim clock at real_time_factor) | lockstep (tests)
+    real_time_factor: 10.0    # sim s per wall s; keep decision latency x factor < shortest wait
+    clock_rate_hz: 50.0
+    command_timeout_s: 10.0   # lockstep only
+    scenario: paper           # paper (case, then nominal) | disturbed-10 | disturbed-50 | custom
+    cycles: 1
+    oven_temperature_c: 1200.0        # custom scenario
+    nominal_oven_temperature_c: 1200.0
+    transport_time_s: 10.0            # custom scenario
+    forced_first_wait_s: -1.0         # custom scenario; < 0 = none
+    ir_noise_k: 2.0                   # custom scenario
+    upsetting_time_s: 0.1
+    min_wait_s: 1.0           # the press's own bounds (Table 1)
+    max_wait_s: 60.0
+    default_wait_s: 10.0      # safe default: the nominal recipe
+    image_encoding: 32FC1     # 32FC1 | 16UC1 | mono16
+    raw_scale: 10.0           # raw frames: C = (raw - raw_offset) / raw_scale
+    raw_offset: 1000.0
+    publish_ground_truth: true
+    expected_nodes: [soft_sensor, mpc]
+    graph_wait_s: 60.0
+    exit_when_done: false
+    diagnostics_period_s: 1.0
+
+/**/soft_sensor:
+  ros__parameters:
+    checkpoint: ""            # "" = deepforge_ros/models/deepforge_default.pt
+    num_threads: 1
+    raw_scale: 10.0           # 16UC1 / mono16 input: C = (raw - raw_offset) / raw_scale
+    raw_offset: 1000.0
+    max_frame_age_s: 1.0      # sim time
+    frame_grace_s: 0.5        # wall time
+    elevation_deg: 30.0       # contour extraction (docs/ir_camera.md)
+    threshold_c: 500.0
+    wavelength_um: 3.9        # 0 = band-integrated
+    edge_margin_px: 3.0
+    lateral_half_angle_deg: 45.0
+    min_workpiece_px: 200
+    max_invalid_fraction: 0.0
+    publish_grain_size_image: true
+    diagnostics_period_s: 1.0
+    stale_after_s: 120.0
+
+/**/mpc:
+  ros__parameters:
+    checkpoint: ""
+    spec_file: ""             # "" = deepforge_ros/config/spec.yaml
+    optimizer: grid           # grid | dual_annealing
+    min_wait_s: 5.0
+    max_wait_s: 60.0
+    grid_step_s: 5.0
+    fallback_wait_s: 10.0
+    use_margin: true
+    upsetting_time_s: 0.1
+    num_threads: 1
+    diagnostics_period_s: 1.0
+
 /**/recorder:
   ros__parameters:
     output_dir: ""            # "" = bags/<run-id> below the working directory

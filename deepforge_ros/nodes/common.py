@@ -13,8 +13,12 @@ from typing import Any
 import rclpy
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -119,6 +123,8 @@ class DeepForgeNode(Node):
             self.declare_parameter(p.name, defaults[p.name], p.descriptor(defaults[p.name]))
         problems = [reason for p in params
                     if (reason := p.reason_refused(self.get_parameter(p.name).value))]
+        if not problems and (reason := self.check_config(self.values())):
+            problems.append(reason)
         if problems:
             raise ParameterError("; ".join(problems))
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -128,6 +134,15 @@ class DeepForgeNode(Node):
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
 
+    def values(self) -> dict[str, Any]:
+        """The current values of the declared parameters."""
+        return {name: self.get_parameter(name).value for name in self._params}
+
+    def check_config(self, values: dict[str, Any]) -> str | None:
+        """Hook: why a combination of parameter values is refused (None = fine); runs at start
+        and before every change, on the values the change would produce."""
+        return None
+
     def _on_set_parameters(self, changed: list[Parameter]) -> SetParametersResult:
         for parameter in changed:
             spec = self._params.get(parameter.name)
@@ -135,9 +150,14 @@ class DeepForgeNode(Node):
                 continue
             reason = spec.reason_refused(parameter.value)
             if reason:
-                self.get_logger().warning(f"parameter refused: {reason}")
-                return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
+                return self._refuse(reason)
+        proposed = self.values() | {p.name: p.value for p in changed if p.name in self._params}
+        reason = self.check_config(proposed)
+        return self._refuse(reason) if reason else SetParametersResult(successful=True)
+
+    def _refuse(self, reason: str) -> SetParametersResult:
+        self.get_logger().warning(f"parameter refused: {reason}")
+        return SetParametersResult(successful=False, reason=reason)
 
     def publisher(self, topic: Topic, msg_type: Any) -> Any:
         return self.create_publisher(msg_type, topic.name, qos_profile(topic.qos))

@@ -1,0 +1,116 @@
+"""Plain-data mirrors of the graph's messages, so the per-node logic runs without rclpy (in the
+nodes, in replay --rerun and in tests). ``deepforge_ros.nodes.convert`` maps them to and from
+the ROS messages; the field names are the messages' field names."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from deepforge_ros import layout
+
+FloatArray = npt.NDArray[np.float32]
+
+
+class Phase(IntEnum):
+    """``deepforge_msgs/PressEvent`` phases (a test checks them against the message)."""
+
+    TRANSPORT_START = 0
+    STROKE_START = 1
+    STROKE_END = 2
+    WAIT_END = 3
+    QUENCH = 4
+    CYCLE_ABORTED = 5
+
+
+class Source(IntEnum):
+    """``deepforge_msgs/MicrostructureField`` sources."""
+
+    SOFT_SENSOR = 0
+    GROUND_TRUTH = 1
+
+
+GROUND_TRUTH_MODEL_ID = "fe-plant"
+
+
+@dataclass(frozen=True)
+class Event:
+    """A press event (``PressEvent``); ``stamp_ns`` is the header stamp."""
+
+    stamp_ns: int
+    workpiece_id: str
+    stroke_index: int
+    phase: Phase
+    upsetting_time_s: float = 0.0
+    height_strain: float = 0.0
+    transport_time_s: float = 0.0
+    wait_time_s: float = 0.0
+    wait_time_is_default: bool = False
+    nominal_oven_temperature_c: float = 0.0
+    detail: str = ""
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.workpiece_id, self.stroke_index, int(self.phase))
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A decoded IR frame: temperatures in C, (rows, cols) float32."""
+
+    stamp_ns: int
+    temperature_c: FloatArray
+
+
+@dataclass(frozen=True)
+class Contour:
+    """An extracted surface contour s_k (``SurfaceTemperature``)."""
+
+    stamp_ns: int
+    workpiece_id: str
+    contour_index: int
+    temperature_c: FloatArray  # (32,), zeros when not valid
+    valid: bool
+    detail: str = ""
+    frame_age_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Fields:
+    """Six fields y_k (``MicrostructureField``)."""
+
+    stamp_ns: int
+    workpiece_id: str
+    stroke_index: int
+    source: Source
+    model_id: str
+    data: FloatArray  # (6, 21, 11) in layout.CHANNELS order
+    inference_time_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.data.shape != layout.STATE_SHAPE:
+            raise ValueError(f"fields must be {layout.STATE_SHAPE}, got {self.data.shape}")
+
+
+@dataclass(frozen=True)
+class Command:
+    """A wait-time command for wait k (``WaitTimeCommand``)."""
+
+    stamp_ns: int
+    workpiece_id: str
+    stroke_index: int
+    wait_time_s: float
+    planned_wait_times_s: tuple[float, ...] = ()
+    predicted_cost: float = float("nan")
+    predicted_violations: float = float("nan")
+    predicted_wait_cost: float = float("nan")
+    predicted_max_grain_size_um: float = float("nan")
+    solve_time_ms: float = 0.0
+    optimizer: str = ""
+    model_id: str = ""
+    fallback: bool = False
+    detail: str = ""
+    extra: dict[str, float] = field(default_factory=dict, compare=False)

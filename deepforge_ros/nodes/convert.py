@@ -1,0 +1,170 @@
+"""ROS messages <-> the plain data of ``deepforge_ros.graph.data`` (one place for the mapping)."""
+
+from __future__ import annotations
+
+import array
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from builtin_interfaces.msg import Time
+from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature, WaitTimeCommand
+from sensor_msgs.msg import Image
+
+from deepforge_ros import layout
+from deepforge_ros.graph.data import Command, Contour, Event, Fields, Phase, Source
+from deepforge_ros.ir.image import encode_raw_counts
+
+NS = 1_000_000_000
+
+
+def stamp_ns(stamp: Time) -> int:
+    return int(stamp.sec) * NS + int(stamp.nanosec)
+
+
+def to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // NS), nanosec=int(ns % NS))
+
+
+def _f32(values: npt.ArrayLike) -> array.array[float]:
+    # array.array fills a float32[] field ~100x faster than a numpy array (ENVIRONMENT.md)
+    return array.array("f", np.asarray(values, dtype=np.float32).ravel().tobytes())
+
+
+def event_from_msg(msg: PressEvent) -> Event:
+    try:
+        phase = Phase(int(msg.phase))
+    except ValueError as error:
+        raise ValueError(f"unknown press event phase {msg.phase}") from error
+    return Event(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index), phase,
+                 float(msg.upsetting_time_s), float(msg.height_strain),
+                 float(msg.transport_time_s), float(msg.wait_time_s),
+                 bool(msg.wait_time_is_default), float(msg.nominal_oven_temperature_c),
+                 msg.detail)
+
+
+def event_to_msg(event: Event, frame_id: str = "press") -> PressEvent:
+    msg = PressEvent()
+    msg.header.stamp = to_stamp(event.stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.workpiece_id = event.workpiece_id
+    msg.stroke_index = event.stroke_index
+    msg.phase = int(event.phase)
+    msg.upsetting_time_s = event.upsetting_time_s
+    msg.height_strain = event.height_strain
+    msg.transport_time_s = event.transport_time_s
+    msg.wait_time_s = event.wait_time_s
+    msg.wait_time_is_default = event.wait_time_is_default
+    msg.nominal_oven_temperature_c = event.nominal_oven_temperature_c
+    msg.detail = event.detail
+    return msg
+
+
+def contour_from_msg(msg: SurfaceTemperature) -> Contour:
+    values = np.asarray(msg.temperature_c, dtype=np.float32)
+    return Contour(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.contour_index), values,
+                   bool(msg.valid) and values.shape == (layout.N_CONTOUR,), msg.detail,
+                   float(msg.frame_age_s))
+
+
+def contour_to_msg(contour: Contour, frame_id: str = "ir_camera") -> SurfaceTemperature:
+    msg = SurfaceTemperature()
+    msg.header.stamp = to_stamp(contour.stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.workpiece_id = contour.workpiece_id
+    msg.contour_index = contour.contour_index
+    msg.temperature_c = _f32(contour.temperature_c)
+    msg.valid = contour.valid
+    msg.detail = contour.detail[:500]
+    msg.frame_age_s = float(contour.frame_age_s)
+    return msg
+
+
+def fields_from_msg(msg: MicrostructureField) -> Fields:
+    data = np.asarray(msg.data, dtype=np.float32)
+    if (msg.rows, msg.cols) != (layout.N_ROWS, layout.N_COLS) or data.size != np.prod(
+            layout.STATE_SHAPE):
+        raise ValueError(f"fields of {msg.rows} x {msg.cols} with {data.size} values, expected "
+                         f"{layout.STATE_SHAPE}")
+    return Fields(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
+                  Source(int(msg.source)), msg.model_id, data.reshape(layout.STATE_SHAPE),
+                  float(msg.inference_time_ms))
+
+
+def fields_to_msg(fields: Fields, frame_id: str = "workpiece") -> MicrostructureField:
+    msg = MicrostructureField()
+    msg.header.stamp = to_stamp(fields.stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.workpiece_id = fields.workpiece_id
+    msg.stroke_index = fields.stroke_index
+    msg.source = int(fields.source)
+    msg.model_id = fields.model_id
+    msg.rows, msg.cols = layout.N_ROWS, layout.N_COLS
+    msg.data = _f32(fields.data)
+    msg.inference_time_ms = float(fields.inference_time_ms)
+    return msg
+
+
+def command_from_msg(msg: WaitTimeCommand) -> Command:
+    return Command(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
+                   float(msg.wait_time_s), tuple(float(w) for w in msg.planned_wait_times_s),
+                   float(msg.predicted_cost), float(msg.predicted_violations),
+                   float(msg.predicted_wait_cost), float(msg.predicted_max_grain_size_um),
+                   float(msg.solve_time_ms), msg.optimizer, msg.model_id, bool(msg.fallback),
+                   msg.detail)
+
+
+def command_to_msg(command: Command, frame_id: str = "press") -> WaitTimeCommand:
+    msg = WaitTimeCommand()
+    msg.header.stamp = to_stamp(command.stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.workpiece_id = command.workpiece_id
+    msg.stroke_index = command.stroke_index
+    msg.wait_time_s = command.wait_time_s
+    msg.planned_wait_times_s = array.array("d", command.planned_wait_times_s)
+    msg.predicted_cost = command.predicted_cost
+    msg.predicted_violations = command.predicted_violations
+    msg.predicted_wait_cost = command.predicted_wait_cost
+    msg.predicted_max_grain_size_um = command.predicted_max_grain_size_um
+    msg.solve_time_ms = command.solve_time_ms
+    msg.optimizer = command.optimizer
+    msg.model_id = command.model_id
+    msg.fallback = command.fallback
+    msg.detail = command.detail[:500]
+    return msg
+
+
+def temperature_image(temperature_c: npt.NDArray[np.floating], stamp: int, encoding: str,
+                      raw_scale: float, raw_offset: float,
+                      frame_id: str = "ir_camera") -> Image:
+    """A camera frame as ``sensor_msgs/Image``: 32FC1 in C, or 16UC1 / mono16 raw counts."""
+    msg = Image()
+    msg.header.stamp = to_stamp(stamp)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(temperature_c.shape[0]), int(temperature_c.shape[1])
+    msg.encoding = encoding
+    msg.is_bigendian = 0
+    if encoding == "32FC1":
+        payload = np.ascontiguousarray(temperature_c, dtype="<f4")
+    else:
+        payload = encode_raw_counts(temperature_c, raw_scale, raw_offset).astype("<u2")
+    msg.step = msg.width * payload.itemsize
+    msg.data = payload.tobytes()
+    return msg
+
+
+def rgb_image(rgb: npt.NDArray[np.uint8], stamp: int, frame_id: str = "workpiece") -> Image:
+    msg = Image()
+    msg.header.stamp = to_stamp(stamp)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(rgb.shape[0]), int(rgb.shape[1])
+    msg.encoding = "rgb8"
+    msg.is_bigendian = 0
+    msg.step = msg.width * 3
+    msg.data = np.ascontiguousarray(rgb, dtype=np.uint8).tobytes()
+    return msg
+
+
+def image_fields(msg: Image) -> dict[str, Any]:
+    return {"encoding": msg.encoding, "height": int(msg.height), "width": int(msg.width),
+            "step": int(msg.step), "is_bigendian": bool(msg.is_bigendian), "data": msg.data}

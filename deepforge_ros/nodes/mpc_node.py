@@ -1,0 +1,152 @@
+"""``mpc_node``: contours + press events in, wait-time commands out.
+
+Subscribes ``deepforge/surface_temperature``, ``press/events`` and ``deepforge/fields``;
+publishes ``press/wait_time_cmd`` (the wait to apply now, the whole remaining plan, predicted
+cost and grain size, solve time, model id, fallback flag) and ``/diagnostics``. The logic is
+``deepforge_ros.graph.decider.Decider`` over ``WaitTimeMPC``; this file only adapts it to ROS.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature, WaitTimeCommand
+
+from deepforge_ros import layout
+from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.data import Command
+from deepforge_ros.graph.decider import Decider
+from deepforge_ros.model.inference import SoftSensor
+from deepforge_ros.nodes import convert
+from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node
+from deepforge_ros.spec import DEFAULT_SPEC_FILE, load_spec
+
+PARAMS = (
+    Param("checkpoint", "soft sensor checkpoint the controller plans with; empty = shipped "
+          "default", read_only=True),
+    Param("spec_file", "part spec YAML (field A, limit, margin, wait weight); empty = shipped",
+          read_only=True),
+    Param("optimizer", "grid (exact) or dual_annealing (the paper's reference)",
+          check=one_of("grid", "dual_annealing")),
+    Param("min_wait_s", "shortest wait the controller commands", layout.WAIT_TIME_S.low,
+          layout.WAIT_TIME_S.high),
+    Param("max_wait_s", "longest wait the controller commands", layout.WAIT_TIME_S.low,
+          layout.WAIT_TIME_S.high),
+    Param("grid_step_s", "wait grid step", 0.5, 30.0),
+    Param("fallback_wait_s", "wait of the fallback plan (no valid plan possible)",
+          layout.WAIT_TIME_S.low, layout.WAIT_TIME_S.high),
+    Param("use_margin", "plan against limit - safety margin"),
+    Param("upsetting_time_s", "the press's planned upsetting time per stroke",
+          layout.UPSETTING_TIME_S.low, layout.UPSETTING_TIME_S.high),
+    Param("num_threads", "torch threads for the rollouts", 1, 16, read_only=True),
+    Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
+)
+
+
+class MPCNode(DeepForgeNode):
+    def __init__(self) -> None:
+        super().__init__(topics.MPC_NODE, PARAMS)
+        self.sensor = SoftSensor.load(self.param("checkpoint") or None,
+                                      num_threads=int(self.param("num_threads")))
+        self.spec = load_spec(self.param("spec_file") or DEFAULT_SPEC_FILE)
+        self.decider = Decider(WaitTimeMPC(self.sensor, self._settings(self.values())),
+                               self.sensor.model_id)
+        self.counts = {"commands": 0, "fallbacks": 0, "events_ignored": 0}
+        self.last: Command | None = None
+        self.predicted_final: dict[str, float] = {}
+        self.pub = self.publisher(topics.WAIT_TIME_CMD, WaitTimeCommand)
+        self.subscription(topics.SURFACE_TEMPERATURE, SurfaceTemperature, self.on_contour)
+        self.subscription(topics.PRESS_EVENTS, PressEvent, self.on_event)
+        self.subscription(topics.FIELDS, MicrostructureField, self.on_fields)
+        self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
+        self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
+        self.get_logger().info(f"MPC ready: {self.decider.mpc.settings.optimizer} on model "
+                               f"{self.sensor.model_id}")
+
+    def _settings(self, v: dict[str, Any]) -> MPCSettings:
+        up = float(v["upsetting_time_s"])
+        spec = getattr(self, "spec", None) or load_spec(v["spec_file"] or DEFAULT_SPEC_FILE)
+        return MPCSettings(spec=spec, wait_bounds_s=(float(v["min_wait_s"]),
+                                                     float(v["max_wait_s"])),
+                           grid_step_s=float(v["grid_step_s"]), optimizer=str(v["optimizer"]),
+                           fallback_wait_s=float(v["fallback_wait_s"]),
+                           upsetting_times_s=(up, up, up),
+                           use_margin=bool(v["use_margin"]))
+
+    def check_config(self, values: dict[str, Any]) -> str | None:
+        try:
+            self._settings(values)
+        except (ValueError, OSError) as error:
+            return f"controller settings refused: {error}"
+        return None
+
+    def _reconfigure(self) -> None:
+        self.decider.mpc.settings = self._settings(self.values())
+
+    def on_event(self, msg: PressEvent) -> None:
+        try:
+            event = convert.event_from_msg(msg)
+        except ValueError as error:
+            self._warn(f"event ignored: {error}")
+            return
+        self._send(self.decider.on_event(event))
+
+    def on_contour(self, msg: SurfaceTemperature) -> None:
+        self._send(self.decider.on_contour(convert.contour_from_msg(msg)))
+
+    def on_fields(self, msg: MicrostructureField) -> None:
+        try:
+            fields = convert.fields_from_msg(msg)
+        except ValueError as error:
+            self._warn(f"fields ignored: {error}")
+            return
+        grain = fields.data[layout.GRAIN_SIZE][self.spec.mask]
+        self.predicted_final[fields.workpiece_id] = float(grain.max())
+
+    def _send(self, commands: list[Command]) -> None:
+        for command in commands:
+            self.pub.publish(convert.command_to_msg(command))
+            self.counts["commands"] += 1
+            self.counts["fallbacks"] += command.fallback
+            self.last = command
+            text = (f"{command.workpiece_id} wait {command.stroke_index}: "
+                    f"{command.wait_time_s:g} s (plan {list(command.planned_wait_times_s)}, "
+                    f"solve {command.solve_time_ms:.1f} ms, {command.detail})")
+            if command.fallback:
+                self._warn(f"fallback plan: {text}")
+            else:
+                self.get_logger().info(text)
+        for warning in self.decider.drain_warnings():
+            self._warn(warning)
+
+    def _warn(self, text: str) -> None:
+        self.counts["events_ignored"] += text.startswith("event ignored")
+        self.get_logger().warning(text)
+        self.diagnose(WARN, text, self._values(), "input")
+
+    def _values(self) -> dict[str, Any]:
+        last = self.last
+        return {"model_id": self.sensor.model_id,
+                "optimizer": self.decider.mpc.settings.optimizer,
+                "solve_time_ms": f"{last.solve_time_ms:.2f}" if last else "nan",
+                "last_fallback": str(last.fallback) if last else "",
+                **self.counts}
+
+    def on_diagnostics(self) -> None:
+        last = self.last
+        if last is not None and last.fallback:
+            self.diagnose(WARN, f"last plan was a fallback: {last.detail}", self._values())
+        elif last is not None and not math.isfinite(last.solve_time_ms):
+            self.diagnose(WARN, "solve time not finite", self._values())
+        else:
+            self.diagnose(OK, "running", self._values())
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(MPCNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,197 @@
+"""``soft_sensor_node``: IR frames + press events in, contours and predicted fields out.
+
+Subscribes ``ir_camera/image`` (remap it to a real camera: ``-r ir_camera/image:=/thermal/image``)
+and ``press/events``; publishes ``deepforge/surface_temperature`` (s_(k-1) at every stroke start),
+``deepforge/fields`` (y_k at every wait end), ``deepforge/grain_size_image`` and ``/diagnostics``.
+The logic is ``deepforge_ros.graph.estimator.Estimator``; this file only adapts it to ROS.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature
+from sensor_msgs.msg import Image
+
+from deepforge_ros import layout
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.data import Contour, Fields, Frame
+from deepforge_ros.graph.estimator import Estimator, EstimatorSettings
+from deepforge_ros.ir import ContourExtractionSettings
+from deepforge_ros.ir.image import ENCODINGS, ImageDecodeError, decode_temperature_image
+from deepforge_ros.model.inference import SoftSensor
+from deepforge_ros.nodes import convert
+from deepforge_ros.nodes.common import ERROR, OK, STALE, WARN, DeepForgeNode, Param, run_node
+
+FRAME_TEMPERATURE_RANGE_C = (-60.0, 2000.0)  # beyond any thermal camera's calibrated span
+
+PARAMS = (
+    Param("checkpoint", "soft sensor checkpoint file; empty = the shipped default model",
+          read_only=True),
+    Param("num_threads", "torch threads for inference (1 = deterministic, leaves cores free)",
+          1, 16, read_only=True),
+    Param("raw_scale", "16UC1/mono16 frames: counts per kelvin, C = (raw - raw_offset) / "
+          "raw_scale", 1e-6, 1e6),
+    Param("raw_offset", "16UC1/mono16 frames: the count that reads 0 C", -1e6, 1e6),
+    Param("max_frame_age_s", "oldest frame (sim time before the stroke start) still used",
+          0.0, 60.0),
+    Param("frame_grace_s", "wall time a stroke start waits for its frame", 0.0, 10.0),
+    Param("elevation_deg", "camera elevation above horizontal (contour extraction)", 1.0, 89.0),
+    Param("threshold_c", "pixels above this are workpiece", 0.0, 1500.0),
+    Param("wavelength_um", "camera's effective wavelength; 0 = band-integrated", 0.0, 20.0),
+    Param("edge_margin_px", "distance of samples from silhouette edges", 0.0, 50.0),
+    Param("lateral_half_angle_deg", "azimuth half range averaged on the lateral surface",
+          1.0, 89.0),
+    Param("min_workpiece_px", "smaller segmented parts are rejected", 1, 10_000_000),
+    Param("max_invalid_fraction", "largest tolerated fraction of NaN/inf pixels", 0.0, 0.99),
+    Param("publish_grain_size_image", "publish the rgb8 grain-size map for Foxglove"),
+    Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
+    Param("stale_after_s", "no frame for this long (wall) = stale input on /diagnostics",
+          0.1, 3600.0),
+)
+
+
+def grain_size_rgb(grain_um: npt.NDArray[np.floating], limit_um: float, scale: int = 10
+                   ) -> npt.NDArray[np.uint8]:
+    """(21, 11) grain size -> (210, 110, 3) rgb8, top of the part up, 0..2x limit on viridis."""
+    from matplotlib import colormaps
+
+    lut = (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+    index = np.clip(np.asarray(grain_um) / (2.0 * limit_um) * 255.0, 0, 255).astype(np.intp)
+    rgb = lut[index[::-1]]
+    return np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
+
+
+class SoftSensorNode(DeepForgeNode):
+    def __init__(self) -> None:
+        super().__init__(topics.SOFT_SENSOR_NODE, PARAMS)
+        path = self.param("checkpoint") or None
+        self.sensor = SoftSensor.load(path, num_threads=int(self.param("num_threads")))
+        from deepforge_ros.spec import load_spec
+
+        self.limit_um = load_spec().grain_size_limit_um
+        self.estimator = Estimator(self.sensor, self._extraction(self.values()),
+                                   self._timing(self.values()))
+        self.counts = {"frames": 0, "frames_rejected": 0, "contours": 0,
+                       "contours_invalid": 0, "fields": 0, "events_ignored": 0}
+        self.last_inference_ms = float("nan")
+        self.last_extraction_ms = float("nan")
+        self.last_frame_wall = time.monotonic()
+        self.last_problem = ""
+        self.contour_pub = self.publisher(topics.SURFACE_TEMPERATURE, SurfaceTemperature)
+        self.fields_pub = self.publisher(topics.FIELDS, MicrostructureField)
+        self.image_pub = self.publisher(topics.GRAIN_SIZE_IMAGE, Image)
+        self.subscription(topics.IR_IMAGE, Image, self.on_image)
+        self.subscription(topics.PRESS_EVENTS, PressEvent, self.on_event)
+        self.create_timer(0.05, self.on_poll)
+        self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
+        self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
+        self.get_logger().info(f"soft sensor ready: model {self.sensor.model_id} "
+                               f"({self.sensor.checkpoint.path})")
+
+    # ------------------------------------------------------------------ configuration
+    @staticmethod
+    def _extraction(v: dict[str, Any]) -> ContourExtractionSettings:
+        return ContourExtractionSettings(
+            elevation_deg=float(v["elevation_deg"]), threshold_c=float(v["threshold_c"]),
+            wavelength_um=float(v["wavelength_um"]) or None,
+            edge_margin_px=float(v["edge_margin_px"]),
+            lateral_half_angle_deg=float(v["lateral_half_angle_deg"]),
+            min_workpiece_px=int(v["min_workpiece_px"]),
+            max_invalid_fraction=float(v["max_invalid_fraction"]))
+
+    @staticmethod
+    def _timing(v: dict[str, Any]) -> EstimatorSettings:
+        return EstimatorSettings(max_frame_age_s=float(v["max_frame_age_s"]),
+                                 frame_grace_s=float(v["frame_grace_s"]))
+
+    def check_config(self, values: dict[str, Any]) -> str | None:
+        try:
+            self._extraction(values)
+        except ValueError as error:
+            return f"contour extraction settings refused: {error}"
+        return None
+
+    def _reconfigure(self) -> None:
+        self.estimator.extraction = self._extraction(self.values())
+        self.estimator.settings = self._timing(self.values())
+
+    # ------------------------------------------------------------------ callbacks
+    def on_image(self, msg: Image) -> None:
+        self.counts["frames"] += 1
+        self.last_frame_wall = time.monotonic()
+        try:
+            image = decode_temperature_image(
+                msg.encoding, msg.height, msg.width, msg.step, bool(msg.is_bigendian), msg.data,
+                float(self.param("raw_scale")), float(self.param("raw_offset")))
+            finite = image[np.isfinite(image)]
+            low, high = FRAME_TEMPERATURE_RANGE_C
+            if finite.size and (finite.min() < low or finite.max() > high):
+                raise ImageDecodeError(f"temperatures {finite.min():.0f}..{finite.max():.0f} C "
+                                       f"outside the physical range {low:g}..{high:g} C "
+                                       "(check raw_scale / raw_offset)")
+        except ImageDecodeError as error:
+            self.counts["frames_rejected"] += 1
+            self._problem(f"frame rejected: {error} (accepted encodings: "
+                          f"{', '.join(ENCODINGS)})")
+            return
+        self._publish(self.estimator.on_frame(Frame(convert.stamp_ns(msg.header.stamp), image)),
+                      [])
+
+    def on_event(self, msg: PressEvent) -> None:
+        try:
+            event = convert.event_from_msg(msg)
+        except ValueError as error:
+            self.counts["events_ignored"] += 1
+            self._problem(f"event ignored: {error}")
+            return
+        contours, fields = self.estimator.on_event(event)
+        self._publish(contours, fields)
+
+    def on_poll(self) -> None:
+        self._publish(self.estimator.poll(), [])
+
+    def _publish(self, contours: list[Contour], fields: list[Fields]) -> None:
+        for contour in contours:
+            self.counts["contours"] += 1
+            self.counts["contours_invalid"] += not contour.valid
+            self.contour_pub.publish(convert.contour_to_msg(contour))
+        for item in fields:
+            self.counts["fields"] += 1
+            self.last_inference_ms = item.inference_time_ms
+            self.fields_pub.publish(convert.fields_to_msg(item))
+            if self.param("publish_grain_size_image"):
+                self.image_pub.publish(convert.rgb_image(
+                    grain_size_rgb(item.data[layout.GRAIN_SIZE], self.limit_um), item.stamp_ns))
+        for warning in self.estimator.drain_warnings():
+            self.counts["events_ignored"] += warning.startswith("event ignored")
+            self._problem(warning)
+
+    def _problem(self, text: str) -> None:
+        self.last_problem = text
+        self.get_logger().warning(text)
+        self.diagnose(WARN, text, self._values(), "input")
+
+    def _values(self) -> dict[str, Any]:
+        return {"model_id": self.sensor.model_id,
+                "inference_time_ms": f"{self.last_inference_ms:.3f}", **self.counts}
+
+    def on_diagnostics(self) -> None:
+        silent = time.monotonic() - self.last_frame_wall
+        if silent > float(self.param("stale_after_s")):
+            self.diagnose(STALE, f"no IR frame for {silent:.1f} s", self._values())
+        elif self.counts["frames"] and self.counts["frames_rejected"] == self.counts["frames"]:
+            self.diagnose(ERROR, f"every frame rejected: {self.last_problem}", self._values())
+        else:
+            self.diagnose(OK, "running", self._values())
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(SoftSensorNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

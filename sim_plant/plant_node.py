@@ -1,0 +1,341 @@
+"""``plant_node``: the simulated press cell (FE plant + IR camera) as a ROS 2 node.
+
+Runs forging cycles of a scenario on the FE plant and publishes what a real cell would: IR
+frames (``ir_camera/image``), press events (``press/events``), the sim time (``/clock``), and, as
+a simulator only can, the true fields (``plant/ground_truth/fields``). It applies the wait-time
+commands it receives (``press/wait_time_cmd``) through ``CommandGate``: bounds, workpiece,
+stroke and lateness checks; a rejected or missing command leaves the safe default in force,
+with a warning on ``/diagnostics``.
+
+Time: the plant owns the sim clock. ``mode: realtime`` advances it at ``real_time_factor`` x
+wall time (ticks at ``clock_rate_hz``); the FE computations themselves take no sim time.
+``mode: lockstep`` (tests) jumps the clock and, before each wait, holds until the command for
+that wait has arrived or ``command_timeout_s`` (wall) has passed: fast and deterministic.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+from deepforge_msgs.msg import MicrostructureField, PressEvent, WaitTimeCommand
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image
+
+from deepforge_ros import layout
+from deepforge_ros.control.closed_loop import SUITES, Scenario
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Phase, Source
+from deepforge_ros.graph.press import CommandGate, PressLimits
+from deepforge_ros.ir.image import ENCODINGS
+from deepforge_ros.nodes import convert
+from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node
+
+NS = 1_000_000_000
+SCENARIOS = (*SUITES, "custom")
+
+PARAMS = (
+    Param("mode", "realtime (sim clock at real_time_factor) or lockstep (tests)",
+          check=one_of("realtime", "lockstep")),
+    Param("real_time_factor", "sim seconds per wall second (realtime mode)", 0.01, 1000.0),
+    Param("clock_rate_hz", "/clock ticks per wall second (realtime mode)", 1.0, 1000.0),
+    Param("command_timeout_s", "lockstep: wall time to wait for a command before the default",
+          0.01, 600.0),
+    Param("scenario", f"cycles to run: {', '.join(SCENARIOS)} (custom = the parameters below)",
+          check=one_of(*SCENARIOS), read_only=True),
+    Param("cycles", "number of workpieces (scenario cases are repeated in order)", 1, 1_000_000,
+          read_only=True),
+    Param("oven_temperature_c", "custom scenario: true billet temperature out of the oven",
+          layout.OVEN_TEMPERATURE_C.low, layout.OVEN_TEMPERATURE_C.high),
+    Param("nominal_oven_temperature_c", "oven set point reported in the events",
+          layout.OVEN_TEMPERATURE_C.low, layout.OVEN_TEMPERATURE_C.high),
+    Param("transport_time_s", "custom scenario: transport time", layout.TRANSPORT_TIME_S.low,
+          layout.TRANSPORT_TIME_S.high),
+    Param("forced_first_wait_s", "custom scenario: a stalled handler forces wait 1 (< 0: none)",
+          -1.0, layout.WAIT_TIME_S.high),
+    Param("ir_noise_k", "custom scenario: IR sensor noise sigma", 0.0, 20.0),
+    Param("upsetting_time_s", "upsetting time of every stroke", layout.UPSETTING_TIME_S.low,
+          layout.UPSETTING_TIME_S.high),
+    Param("min_wait_s", "shortest wait the press accepts", 0.1, layout.WAIT_TIME_S.high),
+    Param("max_wait_s", "longest wait the press accepts", 0.1, layout.WAIT_TIME_S.high),
+    Param("default_wait_s", "safe default wait (nominal recipe) when no valid command",
+          0.1, layout.WAIT_TIME_S.high),
+    Param("image_encoding", "IR frames as 32FC1 (C) or 16UC1 / mono16 raw counts",
+          check=one_of(*ENCODINGS)),
+    Param("raw_scale", "raw frames: counts per kelvin", 1e-6, 1e6),
+    Param("raw_offset", "raw frames: the count that reads 0 C", -1e6, 1e6),
+    Param("publish_ground_truth", "publish the plant's true fields (simulation only)"),
+    Param("expected_nodes", "node names to wait for before the first cycle"),
+    Param("graph_wait_s", "longest wait for them (then the press runs on defaults)",
+          0.0, 600.0),
+    Param("exit_when_done", "shut the node down after the last cycle"),
+    Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
+)
+
+
+class PlantNode(DeepForgeNode):
+    def __init__(self) -> None:
+        super().__init__(topics.PLANT_NODE, PARAMS)
+        from sim_plant.process import Plant
+
+        self.plant = Plant()
+        self.gate = CommandGate(self._limits(self.values()))
+        self.lock = threading.Condition()
+        self.sim_ns = time.time_ns()
+        self.wait_start_ns: int | None = None
+        self.stroke_start_wall = 0.0
+        self.answered: set[tuple[str, int]] = set()
+        self.latencies_ms: list[float] = []
+        self.counts = {"cycles": 0, "commands": 0, "rejected": 0, "defaults": 0}
+        self.last_rejection = ""
+        self.stop = threading.Event()
+        self.done = threading.Event()
+        self.clock_pub = self.create_publisher(Clock, topics.CLOCK.name,
+                                               _qos(topics.CLOCK))
+        self.image_pub = self.publisher(topics.IR_IMAGE, Image)
+        self.event_pub = self.publisher(topics.PRESS_EVENTS, PressEvent)
+        self.truth_pub = self.publisher(topics.GROUND_TRUTH, MicrostructureField)
+        self.subscription(topics.WAIT_TIME_CMD, WaitTimeCommand, self.on_command)
+        self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
+        self.add_post_set_parameters_callback(lambda _c: self._reconfigure())
+        press = self.get_namespace().strip("/").replace("/", "-") or "press"
+        self.press = press
+        self.worker = threading.Thread(target=self._run, name="press-cycles", daemon=True)
+        self.worker.start()
+
+    # ------------------------------------------------------------------ configuration
+    @staticmethod
+    def _limits(v: dict[str, Any]) -> PressLimits:
+        return PressLimits(float(v["min_wait_s"]), float(v["max_wait_s"]),
+                           float(v["default_wait_s"]))
+
+    def check_config(self, values: dict[str, Any]) -> str | None:
+        try:
+            self._limits(values)
+        except ValueError as error:
+            return f"press limits refused: {error}"
+        if not all(isinstance(n, str) for n in values["expected_nodes"]):
+            return "expected_nodes must be a list of node names"
+        return None
+
+    def _reconfigure(self) -> None:
+        with self.lock:
+            self.gate.limits = self._limits(self.values())
+
+    def scenarios(self) -> list[Scenario]:
+        name = self.param("scenario")
+        if name != "custom":
+            return list(SUITES[name]())
+        forced = float(self.param("forced_first_wait_s"))
+        return [Scenario("custom", float(self.param("oven_temperature_c")),
+                         float(self.param("transport_time_s")), forced if forced >= 0 else None,
+                         float(self.param("ir_noise_k")),
+                         _three(float(self.param("upsetting_time_s"))))]
+
+    # ------------------------------------------------------------------ commands
+    def on_command(self, msg: WaitTimeCommand) -> None:
+        command = convert.command_from_msg(msg)
+        with self.lock:
+            self.counts["commands"] += 1
+            elapsed = (None if self.wait_start_ns is None
+                       else (self.sim_ns - self.wait_start_ns) / NS)
+            reason = self.gate.offer(command, elapsed)
+            key = (command.workpiece_id, command.stroke_index)
+            if key == (self.gate.workpiece_id, self.gate.stroke_index):
+                if key not in self.answered:
+                    self.latencies_ms.append((time.perf_counter() - self.stroke_start_wall)
+                                             * 1000.0)
+                self.answered.add(key)
+            self.lock.notify_all()
+        if reason is not None:
+            self.counts["rejected"] += 1
+            self.last_rejection = reason
+            self.get_logger().warning(f"command rejected: {reason}")
+            self.diagnose(WARN, f"command rejected: {reason}", self._values(), "commands")
+
+    # ------------------------------------------------------------------ time
+    def _publish_clock(self) -> None:
+        msg = Clock()
+        msg.clock = convert.to_stamp(self.sim_ns)
+        self.clock_pub.publish(msg)
+
+    def _advance(self, seconds: float, until_wait_end: bool = False) -> None:
+        """Let sim time pass (a transport, a stroke or a wait). In a wait the end may move
+        while it runs (a command arrived): it ends at wait start + the plan's wait time."""
+        if self.param("mode") == "lockstep":
+            with self.lock:
+                target = (self.wait_start_ns + int(self.gate.wait.wait_time_s * NS)
+                          if until_wait_end and self.gate.wait and self.wait_start_ns is not None
+                          else self.sim_ns + int(seconds * NS))
+                self.sim_ns = max(self.sim_ns, target)
+            self._publish_clock()
+            return
+        period = 1.0 / float(self.param("clock_rate_hz"))
+        end_ns = self.sim_ns + int(seconds * NS)
+        last = time.monotonic()
+        while not self.stop.is_set():
+            with self.lock:
+                if until_wait_end and self.gate.wait and self.wait_start_ns is not None:
+                    end_ns = self.wait_start_ns + int(self.gate.wait.wait_time_s * NS)
+                if self.sim_ns >= end_ns:
+                    break
+            time.sleep(period)
+            now = time.monotonic()
+            step = int((now - last) * float(self.param("real_time_factor")) * NS)
+            last = now
+            with self.lock:
+                self.sim_ns = min(self.sim_ns + step, end_ns)
+            self._publish_clock()
+        self._publish_clock()
+
+    # ------------------------------------------------------------------ the cycles
+    def _event(self, workpiece: str, k: int, phase: Phase, scenario: Scenario,
+               wait_s: float = 0.0, is_default: bool = False, detail: str = "") -> None:
+        up = scenario.upsetting_times_s[k - 1] if k >= 1 else 0.0
+        strain = layout.HEIGHT_STRAINS[k - 1] if k >= 1 else 0.0
+        event = Event(self.sim_ns, workpiece, k, phase, up if phase != Phase.QUENCH else 0.0,
+                      strain if phase != Phase.QUENCH else 0.0, scenario.transport_time_s,
+                      wait_s, is_default, float(self.param("nominal_oven_temperature_c")),
+                      detail)
+        self.event_pub.publish(convert.event_to_msg(event, self.press))
+
+    def _frame(self, camera: Any, state: Any) -> None:
+        image = camera.render_plant(self.plant.mesh, state.coords, state.temperature_c)
+        self.image_pub.publish(convert.temperature_image(
+            image, self.sim_ns, str(self.param("image_encoding")),
+            float(self.param("raw_scale")), float(self.param("raw_offset"))))
+
+    def _truth(self, workpiece: str, k: int, state: Any) -> None:
+        if self.param("publish_ground_truth"):
+            self.truth_pub.publish(convert.fields_to_msg(Fields(
+                self.sim_ns, workpiece, k, Source.GROUND_TRUTH, GROUND_TRUTH_MODEL_ID,
+                np.asarray(state.states[-1], dtype=np.float32))))
+
+    def _wait_for_graph(self) -> None:
+        expected = [str(n) for n in self.param("expected_nodes")]
+        deadline = time.monotonic() + float(self.param("graph_wait_s"))
+        ns = self.get_namespace()
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            present = {name for name, space in self.get_node_names_and_namespaces()
+                       if space == ns}
+            matched = all(pub.get_subscription_count() >= self.count_subscribers(pub.topic_name)
+                          for pub in (self.image_pub, self.event_pub, self.truth_pub))
+            if set(expected) <= present and matched:
+                time.sleep(0.3)  # let the last matches settle
+                return
+            time.sleep(0.05)
+        if expected and not self.stop.is_set():
+            self.get_logger().warning(f"started without all of {expected}: the press runs on "
+                                      "its defaults where no command arrives")
+
+    def _run(self) -> None:
+        from sim_plant.camera import CameraSettings, IRCamera
+
+        try:
+            self._wait_for_graph()
+            scenarios = self.scenarios()
+            for n in range(int(self.param("cycles"))):
+                if self.stop.is_set():
+                    return
+                scenario = scenarios[n % len(scenarios)]
+                camera = IRCamera(CameraSettings(noise_sigma_k=scenario.ir_noise_k),
+                                  seed=scenario.seed + n)
+                self._cycle(f"{self.press}-{n + 1:06d}", scenario, camera)
+                self.counts["cycles"] += 1
+        except Exception as error:  # noqa: BLE001 - reported, then the node stays up
+            self.get_logger().error(f"press cycle failed: {type(error).__name__}: {error}")
+            self.diagnose(WARN, f"press cycle failed: {error}", self._values(), "cycles")
+        finally:
+            self.done.set()
+            if self.param("exit_when_done") and not self.stop.is_set():
+                time.sleep(1.0)  # let reliable messages reach every subscriber
+                self.get_logger().info("all cycles done: shutting down")
+                self.context.try_shutdown()
+
+    def _cycle(self, workpiece: str, scenario: Scenario, camera: Any) -> None:
+        with self.lock:
+            self.gate.new_workpiece(workpiece)
+            self.wait_start_ns = None
+        self._event(workpiece, 0, Phase.TRANSPORT_START, scenario)
+        self.get_logger().info(f"{workpiece}: {scenario.name}")
+        state = self.plant.start(scenario.oven_temperature_c, scenario.transport_time_s)
+        self._advance(scenario.transport_time_s)
+        for k in range(1, layout.N_STROKES + 1):
+            if self.stop.is_set():
+                return
+            self._frame(camera, state)
+            with self.lock:
+                self.gate.begin_stroke(k)
+                self.stroke_start_wall = time.perf_counter()
+            self._event(workpiece, k, Phase.STROKE_START, scenario)
+            self.plant.stroke(state, scenario.upsetting_times_s[k - 1])
+            self._advance(scenario.upsetting_times_s[k - 1])
+            if self.param("mode") == "lockstep":
+                deadline = time.monotonic() + float(self.param("command_timeout_s"))
+                with self.lock:
+                    while ((workpiece, k) not in self.answered and not self.stop.is_set()
+                           and time.monotonic() < deadline):
+                        self.lock.wait(timeout=0.05)
+            with self.lock:
+                plan = self.gate.begin_wait(k)
+                self.wait_start_ns = self.sim_ns
+            forced = k == 1 and scenario.forced_first_wait_s is not None
+            self._event(workpiece, k, Phase.STROKE_END, scenario, plan.wait_time_s,
+                        plan.is_default, f"wait planned from {plan.source}")
+            if forced:
+                with self.lock:
+                    self.gate.force_wait(float(scenario.forced_first_wait_s or 0.0),
+                                         "a stalled handler (disturbance)")
+            self._advance(0.0, until_wait_end=True)
+            with self.lock:
+                applied = self.gate.wait
+                self.wait_start_ns = None
+            assert applied is not None
+            is_default = applied.is_default
+            self.counts["defaults"] += is_default
+            detail = f"from {applied.source}"
+            self.plant.wait(state, applied.wait_time_s)
+            self._truth(workpiece, k, state)
+            self._event(workpiece, k, Phase.WAIT_END, scenario, applied.wait_time_s, is_default,
+                        detail)
+        self._frame(camera, state)
+        self._event(workpiece, layout.N_STROKES, Phase.QUENCH, scenario)
+
+    # ------------------------------------------------------------------ status
+    def _values(self) -> dict[str, Any]:
+        lat = np.asarray(self.latencies_ms[-200:])
+        return {**self.counts, "sim_time_s": f"{self.sim_ns / NS:.3f}",
+                "command_latency_median_ms": f"{np.median(lat):.2f}" if lat.size else "nan",
+                "command_latency_max_ms": f"{lat.max():.2f}" if lat.size else "nan",
+                "last_rejection": self.last_rejection}
+
+    def on_diagnostics(self) -> None:
+        level = WARN if self.counts["rejected"] or self.counts["defaults"] else OK
+        self.diagnose(level, "cycles done" if self.done.is_set() else "running",
+                      self._values())
+
+    def close(self) -> None:
+        self.stop.set()
+        with self.lock:
+            self.lock.notify_all()
+        self.worker.join(timeout=5.0)
+
+
+def _three(value: float) -> tuple[float, float, float]:
+    return (value, value, value)
+
+
+def _qos(topic: topics.Topic) -> Any:
+    from deepforge_ros.nodes.common import qos_profile
+
+    return qos_profile(topic.qos)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(PlantNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
