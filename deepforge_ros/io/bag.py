@@ -1,0 +1,1005 @@
+"""rosbag2-compatible MCAP bags: a crash-safe writer and a reader that tolerates a cut-off file.
+
+The writer produces what rosbag2's MCAP storage plugin (Jazzy) writes: profile ``ros2``, one
+``ros2msg`` schema per type, ``cdr`` channels with ``offered_qos_profiles`` and
+``topic_type_hash`` metadata, a ``rosbag2`` metadata record, statistics, chunk and message
+indexes, and ``metadata.yaml`` (version 9) beside the file. Two things go beyond rosbag2 so that
+a recorder killed with SIGKILL keeps what it wrote:
+
+- chunks are closed by time: once the oldest message of the open chunk is ``flush_period_s``
+  old, the chunk is compressed and written to the OS (checked on every write and on
+  ``flush_if_due``), so a kill loses at most about one flush period;
+- after every write the file ends with a provisional ``DataEnd`` + ``Footer`` (no summary) +
+  magic, which the next write overwrites. At any moment between writes the file is therefore a
+  complete MCAP without a summary, which the mcap reader, rosbags and rosbag2 (by a fallback
+  scan) read as they find it. Only a kill inside the one ``pwritev`` call of a chunk can leave a
+  cut-off record; ``BagReader`` then reads up to the last complete chunk and says so.
+
+No rclpy here: the reader and writer work on CDR bytes; ``deepforge_ros.commands.replay`` and
+the recorder node do the ROS side.
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import json
+import os
+import re
+import secrets
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import IO, Any, NamedTuple, cast
+
+import yaml
+import zstandard
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from deepforge_ros.graph.topics import QosSpec
+from deepforge_ros.io.msgdefs import full_definition, normalize_type_name
+
+STORAGE_IDENTIFIER = "mcap"
+PROFILE = "ros2"
+SCHEMA_ENCODING = "ros2msg"
+MESSAGE_ENCODING = "cdr"
+METADATA_VERSION = 9  # rosbag2 Jazzy's metadata.yaml version
+METADATA_RECORD = "rosbag2"  # name of the MCAP metadata record rosbag2 writes on close
+METADATA_FILE = "metadata.yaml"
+ROS_DISTRO = os.environ.get("ROS_DISTRO") or "jazzy"
+DEFAULT_FLUSH_PERIOD_S = 1.0
+DEFAULT_CHUNK_SIZE = 1024 * 1024  # bytes of uncompressed records; a chunk also ends by time
+COMPRESSIONS: dict[str, CompressionType] = {
+    "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
+}
+DEFAULT_BAG_ROOT = Path("bags")
+# rmw's RMW_DURATION_INFINITE as rosbag2 writes it ({sec, nsec} of INT64_MAX nanoseconds).
+INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}
+CUSTOM_NAMESPACE_KEY = "deepforge_ros/namespace"
+CUSTOM_RUN_ID_KEY = "deepforge_ros/run_id"
+
+MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+_FOOTER_SIZE = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
+
+
+def _library() -> str:
+    try:
+        ours = version("deepforge_ros")
+    except PackageNotFoundError:
+        ours = "dev"
+    return f"deepforge_ros {ours}; mcap-python {version('mcap')}"
+
+
+LIBRARY = _library()
+
+
+class BagError(Exception):
+    """A bag that cannot be written or read (missing, not MCAP, corrupt, misused writer)."""
+
+
+# --- run ids and paths ----------------------------------------------------------------------
+
+
+def new_run_id(now: datetime | None = None) -> str:
+    """A run id: UTC timestamp plus 4 random hex digits, e.g. ``20261213T071500Z-3f2a``
+    (sorts by time; two recorders started in the same second still differ)."""
+    stamp = (now or datetime.now(UTC)).astimezone(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return f"{stamp}-{secrets.token_hex(2)}"
+
+
+def default_bag_directory(root: Path = DEFAULT_BAG_ROOT, run_id: str | None = None) -> Path:
+    """``<root>/<run-id>``: where a recording goes when no directory is given."""
+    return root / (run_id or new_run_id())
+
+
+def bag_file_name(directory: Path, index: int = 0) -> str:
+    """rosbag2's file naming: ``<directory name>_<index>.mcap``."""
+    return f"{directory.name}_{index}.mcap"
+
+
+# --- QoS as rosbag2 records it ----------------------------------------------------------------
+
+
+def _duration(seconds: float | None) -> dict[str, int]:
+    if seconds is None:
+        return dict(INFINITE_DURATION)
+    nanoseconds = round(seconds * 1e9)
+    return {"sec": nanoseconds // 1_000_000_000, "nsec": nanoseconds % 1_000_000_000}
+
+
+def offered_qos_profile(spec: QosSpec) -> dict[str, Any]:
+    """One entry of rosbag2's ``offered_qos_profiles`` (metadata version 9: policies as strings,
+    durations as ``{sec, nsec}``) for a publisher offering the contract QoS ``spec``.
+
+    rosbag2 records what discovery reports, where history and depth are unknown; the contract
+    knows them, so they are written (``keep_last`` and the depth), which rosbag2 reads back."""
+    return {
+        "history": "keep_last",
+        "depth": spec.depth,
+        "reliability": spec.reliability,
+        "durability": spec.durability,
+        "deadline": _duration(spec.deadline_s),
+        "lifespan": dict(INFINITE_DURATION),
+        "liveliness": "automatic",
+        "liveliness_lease_duration": dict(INFINITE_DURATION),
+        "avoid_ros_namespace_conventions": False,
+    }
+
+
+# Metadata versions <= 8 stored the policies as rmw enum integers.
+_V8_ENUMS = {
+    "history": {0: "system_default", 1: "keep_last", 2: "keep_all", 3: "unknown"},
+    "reliability": {0: "system_default", 1: "reliable", 2: "best_effort", 3: "unknown",
+                    4: "best_available"},
+    "durability": {0: "system_default", 1: "transient_local", 2: "volatile", 3: "unknown",
+                   4: "best_available"},
+    "liveliness": {0: "system_default", 1: "automatic", 3: "manual_by_topic", 4: "unknown",
+                   5: "best_available"},
+}
+
+
+def parse_offered_qos_profiles(text: str | list[Any] | None) -> tuple[dict[str, Any], ...]:
+    """The profiles of a channel's ``offered_qos_profiles`` (YAML text, or already parsed),
+    with the policies as version 9 strings whatever version wrote them."""
+    if not text:
+        return ()
+    try:
+        items = yaml.safe_load(text) if isinstance(text, str) else text
+    except yaml.YAMLError as error:
+        raise BagError(f"offered_qos_profiles is not YAML: {error}") from None
+    if not isinstance(items, list):
+        raise BagError(f"offered_qos_profiles is not a list: {text!r}")
+    profiles = []
+    for item in items:
+        if not isinstance(item, dict):
+            raise BagError(f"offered_qos_profiles entry is not a mapping: {item!r}")
+        profile = dict(item)
+        for key, names in _V8_ENUMS.items():
+            if isinstance(profile.get(key), int):
+                profile[key] = names.get(profile[key], "unknown")
+        profiles.append(profile)
+    return tuple(profiles)
+
+
+def qos_spec_from_profiles(profiles: Sequence[Mapping[str, Any]],
+                           default_depth: int = 10) -> QosSpec:
+    """The QoS to offer when playing a topic back: the first recorded profile (rosbag2 does the
+    same when all publishers offered the same), unknown history -> keep_last ``default_depth``,
+    unknown or system-default policies -> reliable / volatile."""
+    if not profiles:
+        return QosSpec("reliable", "volatile", default_depth)
+    first = profiles[0]
+    reliability = first.get("reliability")
+    durability = first.get("durability")
+    depth = first.get("depth")
+    keep_last = first.get("history") == "keep_last"
+    deadline = first.get("deadline") or INFINITE_DURATION
+    deadline_s = None
+    if deadline != INFINITE_DURATION and (deadline.get("sec") or deadline.get("nsec")):
+        deadline_s = int(deadline.get("sec", 0)) + int(deadline.get("nsec", 0)) * 1e-9
+    return QosSpec(
+        reliability if reliability in ("reliable", "best_effort") else "reliable",
+        durability if durability in ("volatile", "transient_local") else "volatile",
+        int(depth) if keep_last and isinstance(depth, int) and depth > 0 else default_depth,
+        deadline_s,
+    )
+
+
+# --- YAML in yaml-cpp's block style (what rosbag2 writes) --------------------------------------
+
+_PLAIN = re.compile(r"[A-Za-z0-9_./+-][A-Za-z0-9_./+ -]*")
+
+
+def _scalar(value: Any) -> str:
+    if value is None:
+        return "~"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    text = str(value)
+    if _PLAIN.fullmatch(text) and not text.endswith(" ") and yaml.safe_load(text) == text:
+        return text
+    return json.dumps(text)  # a JSON string is a valid double-quoted YAML scalar
+
+
+def _yaml_lines(value: Any, indent: int) -> list[str]:
+    pad = " " * indent
+    if isinstance(value, Mapping):
+        lines = []
+        for key, item in value.items():
+            if isinstance(item, Mapping | list | tuple) and item:
+                lines.append(f"{pad}{key}:")
+                lines.extend(_yaml_lines(item, indent + 2))
+            elif isinstance(item, Mapping):
+                lines.append(f"{pad}{key}: {{}}")
+            elif isinstance(item, list | tuple):
+                lines.append(f"{pad}{key}: []")
+            else:
+                lines.append(f"{pad}{key}: {_scalar(item)}")
+        return lines
+    if isinstance(value, list | tuple):
+        lines = []
+        for item in value:
+            if isinstance(item, Mapping | list | tuple) and item:
+                inner = _yaml_lines(item, indent + 2)
+                lines.append(f"{pad}- {inner[0][indent + 2:]}")
+                lines.extend(inner[1:])
+            elif isinstance(item, Mapping):
+                lines.append(f"{pad}- {{}}")
+            elif isinstance(item, list | tuple):
+                lines.append(f"{pad}- []")
+            else:
+                lines.append(f"{pad}- {_scalar(item)}")
+        return lines
+    return [pad + _scalar(value)]
+
+
+def dump_yaml(value: Any) -> str:
+    """Block-style YAML as yaml-cpp emits it (two-space indents, sequences indented under their
+    key), so the files read like rosbag2's own."""
+    return "\n".join(_yaml_lines(value, 0)) + "\n"
+
+
+# --- type hashes ------------------------------------------------------------------------------
+
+
+def type_hash(type_name: str) -> str:
+    """The RIHS01 hash of ``pkg/msg/Type`` from its type description
+    (``share/<pkg>/msg/<Type>.json``, generated by rosidl since Iron, found through
+    ``AMENT_PREFIX_PATH``). This is the value discovery reports as the topic type hash."""
+    package, name = normalize_type_name(type_name).split("/msg/")
+    full_name = f"{package}/msg/{name}"
+    prefixes = [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    for prefix in prefixes:
+        candidate = prefix / "share" / package / "msg" / f"{name}.json"
+        if not candidate.is_file():
+            continue
+        try:
+            hashes = json.loads(candidate.read_text())["type_hashes"]
+            return next(str(h["hash_string"]) for h in hashes if h["type_name"] == full_name)
+        except (ValueError, KeyError, StopIteration, TypeError) as error:
+            raise LookupError(f"{candidate}: no type hash of {full_name} ({error!r})") from None
+    raise LookupError(f"no type description of {full_name}: share/{package}/msg/{name}.json is "
+                      "in none of the AMENT_PREFIX_PATH prefixes")
+
+
+def type_hash_or_empty(type_name: str) -> str:
+    """``type_hash``, or "" (what rosbag2 writes when it does not know the hash) for a type
+    built without type descriptions (rosidl before Iron)."""
+    try:
+        return type_hash(type_name)
+    except LookupError:
+        return ""
+
+
+# --- writer -----------------------------------------------------------------------------------
+
+
+def _provisional_tail() -> bytes:
+    builder = RecordBuilder()
+    DataEnd(data_section_crc=0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return bytes(builder.end()) + MAGIC
+
+
+_PROVISIONAL_TAIL = _provisional_tail()
+
+
+class _ProvisionalFooterFile:
+    """The output stream of the mcap ``Writer``: every write goes straight to the OS with one
+    ``pwritev`` at the logical end of the file, followed by a provisional DataEnd + Footer +
+    magic that the next write overwrites; ``tell`` gives the logical end (without the tail),
+    so the offsets the Writer puts into its indexes are right. A SIGKILL between two writes
+    therefore leaves a complete (summary-less) MCAP file."""
+
+    def __init__(self, path: Path) -> None:
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self.position = 0
+        self.writes = 0
+        self.provisional = True
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        size = len(data)
+        if size == 0:
+            return 0
+        buffers = [bytes(data) if isinstance(data, memoryview) else data]
+        if self.provisional:
+            buffers.append(_PROVISIONAL_TAIL)
+        total = size + (len(_PROVISIONAL_TAIL) if self.provisional else 0)
+        written = os.pwritev(self._fd, buffers, self.position)
+        if written < total:  # a short write (signal, full disk): finish it byte-exactly
+            rest = b"".join(bytes(b) for b in buffers)[written:]
+            offset = self.position + written
+            while rest:
+                count = os.pwrite(self._fd, rest, offset)
+                if count <= 0:
+                    raise OSError("could not write to the bag file")
+                rest, offset = rest[count:], offset + count
+        self.position += size
+        self.writes += 1
+        return size
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        """Nothing to do: every write already went to the OS (which a SIGKILL does not undo)."""
+
+    def close(self) -> None:
+        """Cut any provisional tail after the real end, make the file durable, close it."""
+        os.ftruncate(self._fd, self.position)
+        os.fsync(self._fd)
+        os.close(self._fd)
+
+
+@dataclass
+class _TopicState:
+    name: str
+    type: str
+    channel_id: int
+    profiles: tuple[dict[str, Any], ...]
+    type_hash: str
+    message_count: int = 0
+    bytes: int = 0
+
+
+class BagWriter:
+    """Writes one rosbag2-compatible bag directory: ``<directory>/<name>_0.mcap`` and, on
+    ``close``, ``metadata.yaml``. Thread-safe (one lock); messages go in with their own log
+    time (receive time, ns) and should come in log-time order, as a recorder produces them.
+    """
+
+    def __init__(self, directory: Path | str, *, flush_period_s: float = DEFAULT_FLUSH_PERIOD_S,
+                 compression: str = "zstd", chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 custom_data: Mapping[str, str] | None = None,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
+        if not flush_period_s > 0:
+            raise ValueError(f"flush_period_s must be > 0, got {flush_period_s}")
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {', '.join(COMPRESSIONS)}: "
+                             f"{compression!r}")
+        self.directory = Path(directory)
+        if self.directory.exists() and (not self.directory.is_dir()
+                                        or any(self.directory.iterdir())):
+            raise BagError(f"{self.directory} already exists and is not an empty directory "
+                           "(a bag directory is never overwritten)")
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.path = self.directory / bag_file_name(self.directory)
+        self.flush_period_s = float(flush_period_s)
+        self.compression = compression
+        self.custom_data = dict(custom_data or {})
+        self._monotonic = monotonic
+        self._lock = threading.Lock()
+        self._file = _ProvisionalFooterFile(self.path)
+        self._writer = Writer(cast(IO[Any], self._file), chunk_size=chunk_size,
+                              compression=COMPRESSIONS[compression])
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._schemas: dict[str, int] = {}
+        self._topics: dict[str, _TopicState] = {}
+        self._pending = 0  # messages in the open chunk
+        self._oldest_pending: float | None = None  # monotonic time the open chunk got its first
+        self._start_ns: int | None = None
+        self._end_ns: int | None = None
+        self._message_count = 0
+        self._chunks_closed_by_time = 0
+        self._closed: BagSummary | None = None
+
+    # topics
+
+    def add_topic(self, name: str, type_name: str, qos: QosSpec | Sequence[Mapping[str, Any]],
+                  type_description_hash: str | None = None) -> None:
+        """Register a topic (absolute name) before its first message; again with the same type
+        is a no-op. ``qos``: the contract QoS its publishers offer, or rosbag2 profiles."""
+        type_name = normalize_type_name(type_name)
+        with self._lock:
+            self._check_open()
+            known = self._topics.get(name)
+            if known is not None:
+                if known.type != type_name:
+                    raise BagError(f"topic {name} is already recorded as {known.type}, "
+                                   f"not {type_name}")
+                return
+            if type_name not in self._schemas:
+                definition = full_definition(type_name).encode()
+                self._schemas[type_name] = self._writer.register_schema(
+                    name=type_name, encoding=SCHEMA_ENCODING, data=definition)
+            profiles = ((offered_qos_profile(qos),) if isinstance(qos, QosSpec)
+                        else tuple(dict(p) for p in qos))
+            digest = (type_hash_or_empty(type_name) if type_description_hash is None
+                      else type_description_hash)
+            channel_id = self._writer.register_channel(
+                topic=name, message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schemas[type_name],
+                metadata={"offered_qos_profiles": dump_yaml(list(profiles)).rstrip("\n"),
+                          "topic_type_hash": digest})
+            self._topics[name] = _TopicState(name, type_name, channel_id, profiles, digest)
+
+    # messages
+
+    def write(self, topic: str, data: bytes, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """Append one CDR message of a registered topic."""
+        with self._lock:
+            self._check_open()
+            state = self._topics.get(topic)
+            if state is None:
+                raise BagError(f"topic {topic} was not added to the bag (add_topic first)")
+            writes_before = self._file.writes
+            self._writer.add_message(
+                channel_id=state.channel_id, log_time=log_time_ns, data=data,
+                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                sequence=state.message_count % 2**32)
+            state.message_count += 1
+            state.bytes += len(data)
+            self._message_count += 1
+            self._start_ns = log_time_ns if self._start_ns is None else min(self._start_ns,
+                                                                            log_time_ns)
+            self._end_ns = log_time_ns if self._end_ns is None else max(self._end_ns,
+                                                                        log_time_ns)
+            now = self._monotonic()
+            if self._file.writes != writes_before:  # the Writer closed a full chunk (by size)
+                self._pending, self._oldest_pending = 0, None
+                return
+            self._pending += 1
+            if self._oldest_pending is None:
+                self._oldest_pending = now
+            elif now - self._oldest_pending >= self.flush_period_s:
+                self._end_chunk()
+                self._chunks_closed_by_time += 1
+
+    def flush_if_due(self) -> bool:
+        """Close the open chunk if its oldest message is ``flush_period_s`` old (call this
+        periodically, so that a quiet topic does not keep messages in memory)."""
+        with self._lock:
+            if self._closed is not None or self._oldest_pending is None:
+                return False
+            if self._monotonic() - self._oldest_pending < self.flush_period_s:
+                return False
+            self._end_chunk()
+            self._chunks_closed_by_time += 1
+            return True
+
+    def flush(self) -> None:
+        """Close the open chunk now (everything written so far survives a SIGKILL)."""
+        with self._lock:
+            self._check_open()
+            if self._pending:
+                self._end_chunk()
+
+    def _end_chunk(self) -> None:
+        self._writer.flush()
+        self._pending, self._oldest_pending = 0, None
+
+    def _check_open(self) -> None:
+        if self._closed is not None:
+            raise BagError(f"{self.path} is closed")
+
+    # state
+
+    @property
+    def message_count(self) -> int:
+        return self._message_count
+
+    @property
+    def file_size(self) -> int:
+        """Bytes on disk so far (without the provisional footer)."""
+        return self._file.position
+
+    @property
+    def pending_messages(self) -> int:
+        """Messages in the open chunk (what a SIGKILL right now would lose)."""
+        return self._pending
+
+    @property
+    def chunks_closed_by_time(self) -> int:
+        return self._chunks_closed_by_time
+
+    def topic_counts(self) -> dict[str, tuple[int, int]]:
+        """Messages and payload bytes written per topic so far."""
+        with self._lock:
+            return {t.name: (t.message_count, t.bytes) for t in self._topics.values()}
+
+    @property
+    def closed(self) -> bool:
+        return self._closed is not None
+
+    # close
+
+    def bag_metadata(self) -> dict[str, Any]:
+        """The bag's rosbag2 metadata (the content of ``rosbag2_bagfile_information``)."""
+        start = self._start_ns or 0
+        duration = (self._end_ns - start) if self._end_ns is not None else 0
+        file_name = self.path.name
+        return {
+            "version": METADATA_VERSION,
+            "storage_identifier": STORAGE_IDENTIFIER,
+            "duration": {"nanoseconds": duration},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": self._message_count,
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": t.name, "type": t.type,
+                                    "serialization_format": MESSAGE_ENCODING,
+                                    "offered_qos_profiles": list(t.profiles),
+                                    "type_description_hash": t.type_hash},
+                 "message_count": t.message_count}
+                for t in self._topics.values()],
+            "compression_format": "",  # chunk compression is inside the MCAP file, not rosbag2's
+            "compression_mode": "",
+            "relative_file_paths": [file_name],
+            "files": [{"path": file_name, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": duration},
+                       "message_count": self._message_count}],
+            "custom_data": self.custom_data or None,
+            "ros_distro": ROS_DISTRO,
+        }
+
+    def close(self) -> BagSummary:
+        """Finish the file (last chunk, ``rosbag2`` metadata record, summary with statistics,
+        footer), write ``metadata.yaml`` and return the bag's summary as read back. Idempotent."""
+        with self._lock:
+            if self._closed is not None:
+                return self._closed
+            self._writer.flush()  # the last chunk, still with a provisional footer behind it
+            self._pending, self._oldest_pending = 0, None
+            metadata = self.bag_metadata()
+            self._file.provisional = False
+            self._writer.add_metadata(METADATA_RECORD,
+                                      {"serialized_metadata": dump_yaml(metadata)})
+            self._writer.finish()
+            self._file.close()
+            temporary = self.directory / f".{METADATA_FILE}.tmp"
+            temporary.write_text(dump_yaml({"rosbag2_bagfile_information": metadata}))
+            temporary.replace(self.directory / METADATA_FILE)
+            self._closed = BagReader(self.directory).summary
+            return self._closed
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --- reader -----------------------------------------------------------------------------------
+
+
+class BagMessage(NamedTuple):
+    """One recorded message: topic, type, CDR bytes, log (receive) time and publish time, ns."""
+
+    topic: str
+    type: str
+    data: bytes
+    log_time_ns: int
+    publish_time_ns: int
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    """A recorded topic as ``ros2 bag info`` lists it."""
+
+    name: str
+    type: str
+    message_count: int
+    serialization_format: str
+    offered_qos_profiles: tuple[dict[str, Any], ...]
+    type_hash: str
+
+    @property
+    def qos(self) -> QosSpec:
+        """The QoS to offer when playing the topic back."""
+        return qos_spec_from_profiles(self.offered_qos_profiles)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "type": self.type, "message_count": self.message_count,
+                "serialization_format": self.serialization_format,
+                "offered_qos_profiles": list(self.offered_qos_profiles),
+                "type_hash": self.type_hash}
+
+
+@dataclass(frozen=True)
+class BagSummary:
+    """What a bag holds: files, time span, counts and topics, and whether it was finalized."""
+
+    path: Path
+    files: tuple[Path, ...]
+    storage_identifier: str
+    profile: str
+    library: str
+    chunk_compression: str
+    message_count: int
+    start_ns: int
+    end_ns: int
+    size_bytes: int
+    topics: tuple[TopicSummary, ...]
+    finalized: bool  # every file has its summary (the writer closed it)
+    truncated: bool  # a file ends inside a record: read up to its last complete chunk
+    has_metadata_yaml: bool
+    ros_distro: str
+    custom_data: dict[str, str] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+    @property
+    def duration_ns(self) -> int:
+        return self.end_ns - self.start_ns if self.message_count else 0
+
+    def topic(self, name: str) -> TopicSummary:
+        for topic in self.topics:
+            if topic.name == name:
+                return topic
+        raise KeyError(f"{name} is not a topic of {self.path}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path), "files": [str(f) for f in self.files],
+            "storage_identifier": self.storage_identifier, "profile": self.profile,
+            "library": self.library, "chunk_compression": self.chunk_compression,
+            "ros_distro": self.ros_distro, "size_bytes": self.size_bytes,
+            "message_count": self.message_count, "start_ns": self.start_ns,
+            "end_ns": self.end_ns, "duration_ns": self.duration_ns,
+            "finalized": self.finalized, "truncated": self.truncated,
+            "has_metadata_yaml": self.has_metadata_yaml, "custom_data": self.custom_data,
+            "notes": list(self.notes), "topics": [t.to_dict() for t in self.topics],
+        }
+
+
+class _ChunkRef(NamedTuple):
+    offset: int  # of the Chunk record (its opcode byte)
+    start_ns: int
+    end_ns: int
+    channels: frozenset[int] | None  # channels with messages in it (None: unknown)
+
+
+_CORRUPT = (McapError, ValueError, struct.error, zstandard.ZstdError, RuntimeError, EOFError,
+            UnicodeDecodeError)
+
+
+class _McapFile:
+    """One MCAP file: its summary when the writer finished it, else a scan of its records up to
+    the last complete one."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.notes: list[str] = []
+        try:
+            self.size = path.stat().st_size
+            self._handle: IO[bytes] = open(path, "rb")  # noqa: SIM115 - closed by close()
+        except OSError as error:
+            raise BagError(f"{path}: cannot open: {error.strerror}") from None
+        try:
+            self._load()
+        except BagError:
+            self._handle.close()
+            raise
+        except _CORRUPT as error:
+            self._handle.close()
+            raise BagError(f"{path}: corrupt MCAP file ({error})") from None
+
+    def close(self) -> None:
+        self._handle.close()
+
+    def _read_at(self, offset: int, size: int) -> bytes:
+        self._handle.seek(offset)
+        return self._handle.read(size)
+
+    def _load(self) -> None:
+        if self._read_at(0, 8) != MAGIC:
+            raise BagError(f"{self.path}: not an MCAP file (bad magic)")
+        opcode, length = _RECORD_HEAD.unpack(self._read_at(8, 9).ljust(9, b"\0"))
+        if opcode != Opcode.HEADER or 17 + length > self.size:
+            raise BagError(f"{self.path}: not an MCAP file (no header record)")
+        body = ReadDataStream(io.BytesIO(self._read_at(17, length)))
+        self.profile = body.read_prefixed_string()
+        self.library = body.read_prefixed_string()
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.chunks: list[_ChunkRef] = []
+        self.loose_messages: list[int] = []  # offsets of Message records outside chunks
+        self.counts: dict[int, int] = {}
+        self.start_ns: int | None = None
+        self.end_ns: int | None = None
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.compressions: set[str] = set()
+        self.finalized = False
+        self.truncated = False
+        footer = self._footer()
+        if footer is not None and footer.summary_start:
+            self._from_summary()
+        else:
+            self._scan()
+
+    def _footer(self) -> Footer | None:
+        if self.size < 8 + _FOOTER_SIZE + 8:
+            return None
+        tail = self._read_at(self.size - _FOOTER_SIZE - 8, _FOOTER_SIZE + 8)
+        opcode, length = _RECORD_HEAD.unpack(tail[:9])
+        if tail[-8:] != MAGIC or opcode != Opcode.FOOTER or length != 20:
+            return None
+        summary_start, offsets_start, crc = struct.unpack("<QQI", tail[9:29])
+        return Footer(summary_start, offsets_start, crc)
+
+    def _from_summary(self) -> None:
+        self._handle.seek(0)
+        reader = make_reader(self._handle)
+        summary = reader.get_summary()
+        if summary is None or (summary.statistics and summary.statistics.message_count
+                               and not summary.chunk_indexes):
+            self._scan()  # unchunked or index-less file: no shortcut
+            return
+        self.finalized = True
+        self.schemas = dict(summary.schemas)
+        self.channels = dict(summary.channels)
+        for index in summary.chunk_indexes:
+            self.chunks.append(_ChunkRef(index.chunk_start_offset, index.message_start_time,
+                                         index.message_end_time,
+                                         frozenset(index.message_index_offsets) or None))
+            self.compressions.add(index.compression)
+        stats = summary.statistics
+        if stats is not None:
+            self.counts = dict(stats.channel_message_counts)
+            if stats.message_count:
+                self.start_ns, self.end_ns = stats.message_start_time, stats.message_end_time
+        else:  # count from the chunks
+            self._count_chunks()
+        for record in reader.iter_metadata():
+            self.metadata[record.name] = dict(record.metadata)
+
+    def _count_chunks(self) -> None:
+        for ref in self.chunks:
+            for record in self.chunk_records(ref):
+                if isinstance(record, Message):
+                    self._count(record)
+
+    def _count(self, message: Message) -> None:
+        self.counts[message.channel_id] = self.counts.get(message.channel_id, 0) + 1
+        t = message.log_time
+        self.start_ns = t if self.start_ns is None else min(self.start_ns, t)
+        self.end_ns = t if self.end_ns is None else max(self.end_ns, t)
+
+    def _scan(self) -> None:
+        """Walk the records from the header on; stop at the data section's end, the footer, or
+        the first record that does not fit in the file (a write cut off by a kill)."""
+        offset = 17 + _RECORD_HEAD.unpack(self._read_at(8, 9))[1]
+        while True:
+            if offset + 9 > self.size:
+                self.truncated = offset != self.size
+                break
+            opcode, length = _RECORD_HEAD.unpack(self._read_at(offset, 9))
+            end = offset + 9 + length
+            if end > self.size:
+                self.truncated = True
+                break
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                break
+            if opcode == Opcode.CHUNK:
+                try:
+                    self._scan_chunk(offset)
+                except BagError as error:
+                    self.truncated = True
+                    self.notes.append(f"{error}: read up to the chunk before it")
+                    return
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
+                stream = ReadDataStream(io.BytesIO(self._read_at(offset + 9, length)))
+                if opcode == Opcode.SCHEMA:
+                    schema = Schema.read(stream)
+                    self.schemas[schema.id] = schema
+                elif opcode == Opcode.CHANNEL:
+                    channel = Channel.read(stream)
+                    self.channels[channel.id] = channel
+                elif opcode == Opcode.MESSAGE:
+                    self._count(Message.read(stream, length))
+                    self.loose_messages.append(offset)
+                else:
+                    record = Metadata.read(stream)
+                    self.metadata[record.name] = dict(record.metadata)
+            offset = end
+        if self.truncated:
+            self.notes.append(f"{self.path.name}: cut off at byte {offset} of {self.size} (the "
+                              "writer was killed while writing): read up to its last complete "
+                              "chunk")
+        else:
+            self.notes.append(f"{self.path.name}: not finalized (no summary; the writer did not "
+                              "close it): read by scanning its chunks")
+
+    def _scan_chunk(self, offset: int) -> None:
+        start, end = struct.unpack("<QQ", self._read_at(offset + 9, 16))
+        records = self.chunk_records(_ChunkRef(offset, start, end, None))
+        channels = set()
+        for record in records:
+            if isinstance(record, Schema):
+                self.schemas[record.id] = record
+            elif isinstance(record, Channel):
+                self.channels[record.id] = record
+            elif isinstance(record, Message):
+                self._count(record)
+                channels.add(record.channel_id)
+        self.chunks.append(_ChunkRef(offset, start, end, frozenset(channels)))
+
+    def chunk_records(self, ref: _ChunkRef) -> list[Any]:
+        """The records inside one chunk (decompressed, CRC checked)."""
+        try:
+            self._handle.seek(ref.offset + 9)
+            chunk = Chunk.read(ReadDataStream(self._handle))
+            self.compressions.add(chunk.compression)
+            return list(breakup_chunk(chunk, validate_crc=True))
+        except _CORRUPT as error:
+            raise BagError(f"{self.path}: corrupt chunk at byte {ref.offset} "
+                           f"({error!r})") from None
+
+    def loose_message(self, offset: int) -> Message:
+        length = _RECORD_HEAD.unpack(self._read_at(offset, 9))[1]
+        return Message.read(ReadDataStream(io.BytesIO(self._read_at(offset + 9, length))), length)
+
+
+class BagReader:
+    """Reads a bag directory (``metadata.yaml`` + its files, or its ``.mcap`` files when the
+    recorder never wrote ``metadata.yaml``) or a single ``.mcap`` file.
+
+    ``messages()`` yields ``BagMessage``s in log-time order (ties in file order), optionally for
+    some topics only; ``summary`` describes the bag. A file the writer did not finish is read
+    up to its last complete chunk, and ``summary.notes`` says so.
+    """
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self._yaml: dict[str, Any] | None = None
+        notes: list[str] = []
+        if self.path.is_dir():
+            files = self._directory_files(notes)
+        elif self.path.is_file():
+            files = [self.path]
+        else:
+            raise BagError(f"{self.path}: no such bag (neither a bag directory nor an .mcap file)")
+        self._files: list[_McapFile] = []
+        try:
+            for file in files:
+                self._files.append(_McapFile(file))
+        except BagError:
+            self.close()
+            raise
+        self.summary = self._summarize(notes)
+
+    def _directory_files(self, notes: list[str]) -> list[Path]:
+        metadata_path = self.path / METADATA_FILE
+        if not metadata_path.is_file():
+            files = sorted(self.path.glob("*.mcap"))
+            if not files:
+                raise BagError(f"{self.path}: not a bag directory (no {METADATA_FILE} and no "
+                               ".mcap file)")
+            notes.append(f"no {METADATA_FILE} (the recorder did not finish): reading "
+                         f"{', '.join(f.name for f in files)}")
+            return files
+        try:
+            content = yaml.safe_load(metadata_path.read_text())
+            info = content["rosbag2_bagfile_information"]
+            relative = [str(p) for p in info["relative_file_paths"]]
+            storage = info.get("storage_identifier")
+        except (yaml.YAMLError, KeyError, TypeError, OSError) as error:
+            raise BagError(f"{metadata_path}: not a rosbag2 metadata file ({error!r})") from None
+        if storage != STORAGE_IDENTIFIER:
+            raise BagError(f"{metadata_path}: storage {storage!r} is not supported (only mcap)")
+        files = [self.path / Path(p).name for p in relative]
+        if missing := [str(f) for f in files if not f.is_file()]:
+            raise BagError(f"{metadata_path}: lists files that are missing: {', '.join(missing)}")
+        self._yaml = info
+        return files
+
+    def _summarize(self, notes: list[str]) -> BagSummary:
+        topics: dict[str, dict[str, Any]] = {}
+        starts, ends = [], []
+        for file in self._files:
+            notes.extend(file.notes)
+            if file.profile != PROFILE:
+                notes.append(f"{file.path.name}: profile {file.profile!r}, not {PROFILE!r}")
+            if file.start_ns is not None and file.end_ns is not None:
+                starts.append(file.start_ns)
+                ends.append(file.end_ns)
+            for channel_id, channel in file.channels.items():
+                schema = file.schemas.get(channel.schema_id)
+                entry = topics.setdefault(channel.topic, {
+                    "type": schema.name if schema else "",
+                    "format": channel.message_encoding,
+                    "profiles": parse_offered_qos_profiles(
+                        channel.metadata.get("offered_qos_profiles")),
+                    "hash": channel.metadata.get("topic_type_hash", ""),
+                    "count": 0})
+                entry["count"] += file.counts.get(channel_id, 0)
+        message_count = sum(t["count"] for t in topics.values())
+        custom: dict[str, str] = {}
+        distro = ""
+        recorded = self._yaml or self._metadata_record()
+        if recorded:
+            custom = {str(k): str(v) for k, v in (recorded.get("custom_data") or {}).items()}
+            distro = str(recorded.get("ros_distro") or "")
+            if self._yaml and int(self._yaml.get("message_count", -1)) != message_count:
+                notes.append(f"{METADATA_FILE} says {self._yaml.get('message_count')} messages, "
+                             f"the files hold {message_count}")
+        compressions = sorted({c for f in self._files for c in f.compressions} - {""})
+        return BagSummary(
+            path=self.path, files=tuple(f.path for f in self._files),
+            storage_identifier=STORAGE_IDENTIFIER,
+            profile=self._files[0].profile, library=self._files[0].library,
+            chunk_compression="+".join(compressions) or "none",
+            message_count=message_count,
+            start_ns=min(starts) if starts else 0, end_ns=max(ends) if ends else 0,
+            size_bytes=sum(f.size for f in self._files),
+            topics=tuple(TopicSummary(name, t["type"], t["count"], t["format"], t["profiles"],
+                                      t["hash"]) for name, t in topics.items()),
+            finalized=all(f.finalized for f in self._files),
+            truncated=any(f.truncated for f in self._files),
+            has_metadata_yaml=self._yaml is not None, ros_distro=distro, custom_data=custom,
+            notes=tuple(notes))
+
+    def _metadata_record(self) -> dict[str, Any] | None:
+        for file in self._files:
+            text = file.metadata.get(METADATA_RECORD, {}).get("serialized_metadata")
+            if text:
+                try:
+                    content = yaml.safe_load(text)
+                except yaml.YAMLError:
+                    continue
+                if isinstance(content, dict):
+                    return content
+        return None
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+        """The messages in log-time order; ``topics``: recorded (absolute) names to keep."""
+        wanted = None if topics is None else set(topics)
+        heap: list[tuple[int, int, int, int, Any]] = []
+        for file_index, file in enumerate(self._files):
+            selected = {cid for cid, ch in file.channels.items()
+                        if wanted is None or ch.topic in wanted}
+            for order, ref in enumerate(file.chunks):
+                if ref.channels is None or ref.channels & selected:
+                    heap.append((ref.start_ns, file_index, order, -1, ref))
+            for order, offset in enumerate(file.loose_messages):
+                message = file.loose_message(offset)
+                if message.channel_id in selected:
+                    heap.append((message.log_time, file_index, -1, order, message))
+        heapq.heapify(heap)
+        while heap:
+            _, file_index, order, position, item = heapq.heappop(heap)
+            file = self._files[file_index]
+            if isinstance(item, _ChunkRef):
+                position = 0
+                for record in file.chunk_records(item):
+                    if not isinstance(record, Message):
+                        continue
+                    channel = file.channels.get(record.channel_id)
+                    if channel is None or (wanted is not None and channel.topic not in wanted):
+                        continue
+                    heapq.heappush(heap, (record.log_time, file_index, order, position, record))
+                    position += 1
+                continue
+            channel = file.channels[item.channel_id]
+            schema = file.schemas.get(channel.schema_id)
+            yield BagMessage(channel.topic, schema.name if schema else "", bytes(item.data),
+                             item.log_time, item.publish_time)
+
+    def close(self) -> None:
+        for file in self._files:
+            file.close()
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_summary(path: Path | str) -> BagSummary:
+    """The summary of the bag at ``path`` (directory or .mcap file)."""
+    with BagReader(path) as reader:
+        return reader.summary
