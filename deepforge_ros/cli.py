@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("evaluate", "accuracy of a soft-sensor checkpoint on a dataset split"),
     "closed-loop": ("closed_loop", "plant + IR camera + soft sensor + controller, judged on "
                     "the plant"),
+    "run": ("run", "the closed loop as a ROS 2 graph of processes, recorded to a bag"),
 }
 
 

@@ -1,5 +1,6 @@
-"""Isolation of ROS traffic for a test run: a ROS_DOMAIN_ID no other concurrent run holds, and
-discovery limited to this host, so tests never see (or send to) another graph."""
+"""Isolation of ROS traffic for a run (``deepforge run``, a test session): a ROS_DOMAIN_ID no
+other concurrent run on this host holds, and discovery limited to this host, so a run never
+sees (or sends to) another graph and no packet leaves loopback."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 from typing import IO
 
 DOMAIN_IDS = range(1, 102)  # 0 is the default everyone else uses
-LOCK_DIR = Path("/tmp/deepforge-test-domains")
+LOCK_DIR = Path("/tmp/deepforge-domains")  # shared by runs and test sessions
 
 
 def claim_domain() -> tuple[int, IO[str]]:
@@ -33,12 +34,23 @@ def claim_domain() -> tuple[int, IO[str]]:
     raise RuntimeError("every ROS_DOMAIN_ID 1-101 is taken by another test run")
 
 
+def isolated_env(domain: int, base: dict[str, str] | None = None) -> dict[str, str]:
+    """An environment for child processes on an isolated, loopback-only domain."""
+    env = dict(os.environ if base is None else base)
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.pop("ROS_STATIC_PEERS", None)
+    return env
+
+
 def isolate(domain: int) -> None:
     """Point this process (and every child) at an isolated, loopback-only domain."""
-    os.environ["ROS_DOMAIN_ID"] = str(domain)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ.pop("ROS_LOCALHOST_ONLY", None)
-    os.environ.pop("ROS_STATIC_PEERS", None)
+    env = isolated_env(domain)
+    for key in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS"):
+        os.environ.pop(key, None)
+    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        os.environ[key] = env[key]
 
 
 def clean_shared_memory() -> None:

@@ -258,7 +258,7 @@ class PlantNode(DeepForgeNode):
         with self.lock:
             self.gate.new_workpiece(workpiece)
             self.wait_start_ns = None
-        self._event(workpiece, 0, Phase.TRANSPORT_START, scenario)
+        self._event(workpiece, 0, Phase.TRANSPORT_START, scenario, detail=scenario.name)
         self.get_logger().info(f"{workpiece}: {scenario.name}")
         state = self.plant.start(scenario.oven_temperature_c, scenario.transport_time_s)
         self._advance(scenario.transport_time_s)

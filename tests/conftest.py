@@ -1,4 +1,4 @@
-"""Test-run wide setup: every run gets its own ROS domain on loopback (see ros_isolation)."""
+"""Test-run wide setup: every run gets its own ROS domain on loopback (deepforge_ros.isolation)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from tests.ros_isolation import claim_domain, clean_shared_memory, isolate
+from deepforge_ros.isolation import claim_domain, clean_shared_memory, isolate
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -106,6 +106,7 @@ class ScenarioResult:
     final_grain_um: npt.NDArray[np.float64] = field(repr=False)
     contour_errors_k: list[float] = field(default_factory=list)
     wall_s: float = 0.0
+    contours_c: list[npt.NDArray[np.float64] | None] = field(default_factory=list, repr=False)
 
     @property
     def total_wait_s(self) -> float:
@@ -205,7 +206,7 @@ class ClosedLoop:
             spec_met=self.spec.met(final), violating_nodes=self.spec.violations(final),
             max_grain_a_um=float(final[self.spec.mask].max()),
             predicted_max_grain_a_um=predicted_max, final_grain_um=np.asarray(final),
-            contour_errors_k=errors, wall_s=time.perf_counter() - clock)
+            contour_errors_k=errors, wall_s=time.perf_counter() - clock, contours_c=contours)
 
     # ------------------------------------------------------------------ oracle
     def oracle_plan(self, state: Any, scenario: Scenario, waits_done: list[float]) -> list[float]:

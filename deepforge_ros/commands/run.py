@@ -1,0 +1,148 @@
+"""`deepforge run`: the closed loop as a ROS 2 graph. The plant, soft sensor, MPC and recorder
+nodes each run as their own OS process on an isolated domain (loopback only) for one or more
+cycles of a scenario; the run is always recorded to ``bags/<run-id>/``; afterwards every process
+is stopped and the bag is read back into a per-cycle summary (and a PNG)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import sys
+import time
+from collections.abc import Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from deepforge_ros.control.closed_loop import SUITES
+
+    parser.add_argument("--scenario", default="paper", choices=[*SUITES, "custom"],
+                        help="cycles to run (default: the paper's disturbance case)")
+    parser.add_argument("--cycles", type=int, default=1, help="workpieces to forge (default 1)")
+    parser.add_argument("--namespace", default="press1", help="ROS namespace of the press")
+    parser.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                        help="sim clock at --rtf x wall time, or lockstep (as fast as possible)")
+    parser.add_argument("--rtf", type=float, default=10.0, help="real-time factor (realtime)")
+    parser.add_argument("--optimizer", choices=("grid", "dual_annealing"), default="grid")
+    parser.add_argument("--checkpoint", default="", help="soft sensor checkpoint (default: "
+                        "the shipped model)")
+    parser.add_argument("--image-encoding", choices=("32FC1", "16UC1", "mono16"),
+                        default="32FC1", help="IR frames of the simulated camera")
+    parser.add_argument("--bags", default="bags", help="where the run's bag directory goes")
+    parser.add_argument("--param", action="append", default=[], metavar="NODE.NAME=VALUE",
+                        help="any node parameter, e.g. plant.ir_noise_k=3.0 (YAML value)")
+    parser.add_argument("--timeout", type=float, default=600.0,
+                        help="give up (and stop everything) after this many seconds")
+    parser.add_argument("--no-plot", action="store_true", help="skip the summary PNG")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def new_run_id() -> str:
+    return f"{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}-{secrets.token_hex(2)}"
+
+
+def parse_param(text: str) -> tuple[str, str, Any]:
+    import yaml
+
+    key, sep, value = text.partition("=")
+    node, dot, name = key.partition(".")
+    if not (sep and dot and node and name):
+        raise ValueError(f"--param {text!r}: expected NODE.NAME=VALUE")
+    return node, name, yaml.safe_load(value)
+
+
+def bag_messages(bag_dir: Path) -> Iterator[tuple[str, str, bytes, int]]:
+    """(topic, type, cdr, log time ns) of every message of a bag directory, in log order."""
+    from mcap.reader import make_reader
+
+    for path in sorted(bag_dir.glob("*.mcap")):
+        with open(path, "rb") as handle:
+            reader = make_reader(handle)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                yield (channel.topic, schema.name if schema else "", message.data,
+                       message.log_time)
+
+
+def run(args: argparse.Namespace) -> int:
+    from deepforge_ros.io import run_report
+    from deepforge_ros.isolation import claim_domain, clean_shared_memory, isolated_env
+    from deepforge_ros.launching import NodeGraph
+
+    overrides: dict[str, dict[str, Any]] = {
+        "plant": {"mode": args.mode, "real_time_factor": float(args.rtf),
+                  "scenario": args.scenario, "cycles": int(args.cycles),
+                  "image_encoding": args.image_encoding, "exit_when_done": True,
+                  "expected_nodes": ["soft_sensor", "mpc", "recorder"]},
+        "soft_sensor": {"use_sim_time": True, "checkpoint": args.checkpoint},
+        "mpc": {"use_sim_time": True, "checkpoint": args.checkpoint,
+                "optimizer": args.optimizer},
+        "recorder": {},
+    }
+    try:
+        for text in args.param:
+            node, name, value = parse_param(text)
+            if node not in overrides:
+                raise ValueError(f"--param {text!r}: unknown node {node!r} "
+                                 f"({', '.join(overrides)})")
+            overrides[node][name] = value
+    except ValueError as error:
+        print(f"deepforge run: {error}", file=sys.stderr)
+        return 2
+    run_id = new_run_id()
+    bag_dir = Path(args.bags).resolve() / run_id
+    overrides["recorder"]["output_dir"] = str(bag_dir)
+    log_dir = bag_dir.parent / f".{run_id}-logs"
+    domain, lock = claim_domain()
+    print(f"run {run_id}: scenario {args.scenario}, {args.cycles} cycle(s), {args.mode}"
+          f"{f' x{args.rtf:g}' if args.mode == 'realtime' else ''}, ROS_DOMAIN_ID {domain} "
+          f"(loopback), bag {bag_dir}", flush=True)
+    graph = NodeGraph(log_dir, isolated_env(domain), args.namespace, overrides)
+    clock = time.monotonic()
+    code = 0
+    try:
+        graph.start(["recorder", "mpc", "soft_sensor", "plant"])
+        exit_code = graph.wait("plant", args.timeout)
+        if exit_code is None:
+            print(f"deepforge run: timed out after {args.timeout:g} s", file=sys.stderr)
+            code = 1
+        elif exit_code != 0:
+            print(f"deepforge run: plant_node exited with {exit_code}:\n"
+                  f"{graph.processes['plant'].output()[-2000:]}", file=sys.stderr)
+            code = 1
+        time.sleep(0.5)  # the last messages reach the recorder
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        codes = graph.stop_all(order=("plant", "soft_sensor", "mpc", "recorder"))
+        clean_shared_memory()
+        lock.close()
+    failed = {n: c for n, c in codes.items() if c not in (0, -2)}
+    for node, c in failed.items():
+        print(f"deepforge run: {node} exited with {c}; log: {graph.processes[node].log_path}",
+              file=sys.stderr)
+    if not any(bag_dir.glob("*.mcap")):
+        print(f"deepforge run: no bag was written in {bag_dir}; logs in {log_dir}",
+              file=sys.stderr)
+        return 1
+    logs = bag_dir / "logs"
+    log_dir.rename(logs)
+    presses = run_report.read_run(bag_messages(bag_dir))
+    summary = run_report.summarize(presses)
+    summary.update(run_id=run_id, bag=str(bag_dir), wall_s=time.monotonic() - clock,
+                   exit_codes=codes)
+    (bag_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    if not args.no_plot:
+        try:
+            run_report.plot_run(bag_dir / "summary.png", presses)
+        except ValueError as error:
+            print(f"deepforge run: no summary plot: {error}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(run_report.format_summary(summary))
+        print(f"bag: {bag_dir}  (summary.json, summary.png, logs/)  {summary['wall_s']:.1f} s")
+    complete = all(c.get("quenched") for p in summary["presses"].values() for c in p["cycles"])
+    return code or (0 if complete and not failed else 1)

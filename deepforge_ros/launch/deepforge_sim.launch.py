@@ -1,0 +1,57 @@
+"""The simulated press cell on Jazzy: `ros2 launch deepforge_ros deepforge_sim.launch.py`.
+
+The same graph as `deepforge run` (one process per node, recorded), from the same parameter
+file (share/deepforge_ros/config/deepforge.yaml). Arguments:
+  namespace:=press1  scenario:=paper  cycles:=1  mode:=realtime  real_time_factor:=10.0
+  record:=true  params_file:=<yaml overriding the defaults>
+Plug a real camera in by remapping the soft sensor's input, e.g. add
+  camera_topic:=/thermal_camera/image_raw
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition
+from launch.substitutions import LaunchConfiguration, PythonExpression
+from launch_ros.actions import Node
+
+
+def generate_launch_description() -> LaunchDescription:
+    defaults = os.path.join(get_package_share_directory("deepforge_ros"), "config",
+                            "deepforge.yaml")
+    ns = LaunchConfiguration("namespace")
+    params = [defaults, LaunchConfiguration("params_file")]
+    sim_time = {"use_sim_time": True}
+    arguments = [
+        DeclareLaunchArgument("namespace", default_value="press1"),
+        DeclareLaunchArgument("scenario", default_value="paper"),
+        DeclareLaunchArgument("cycles", default_value="1"),
+        DeclareLaunchArgument("mode", default_value="realtime"),
+        DeclareLaunchArgument("real_time_factor", default_value="10.0"),
+        DeclareLaunchArgument("record", default_value="true"),
+        DeclareLaunchArgument("simulate", default_value="true",
+                              description="false: no plant node (a real cell publishes)"),
+        DeclareLaunchArgument("camera_topic", default_value="ir_camera/image"),
+        DeclareLaunchArgument("params_file", default_value=defaults),
+    ]
+    plant = Node(
+        package="deepforge_ros", executable="plant_node", name="plant", namespace=ns,
+        parameters=[*params, {"scenario": LaunchConfiguration("scenario"),
+                              "cycles": PythonExpression(["int(", LaunchConfiguration("cycles"),
+                                                          ")"]),
+                              "mode": LaunchConfiguration("mode"),
+                              "real_time_factor": PythonExpression(
+                                  ["float(", LaunchConfiguration("real_time_factor"), ")"])}],
+        condition=IfCondition(LaunchConfiguration("simulate")), output="screen")
+    soft_sensor = Node(
+        package="deepforge_ros", executable="soft_sensor_node", name="soft_sensor",
+        namespace=ns, parameters=[*params, sim_time],
+        remappings=[("ir_camera/image", LaunchConfiguration("camera_topic"))], output="screen")
+    mpc = Node(package="deepforge_ros", executable="mpc_node", name="mpc", namespace=ns,
+               parameters=[*params, sim_time], output="screen")
+    recorder = Node(package="deepforge_ros", executable="recorder_node", name="recorder",
+                    namespace=ns, parameters=params, output="screen",
+                    condition=IfCondition(LaunchConfiguration("record")))
+    return LaunchDescription([*arguments, recorder, mpc, soft_sensor, plant])

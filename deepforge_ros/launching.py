@@ -1,0 +1,163 @@
+"""Starting and stopping the DeepForge nodes as OS processes (``deepforge run``, the tests, the
+benchmarks): the stand-in for ``ros2 launch`` on a machine without the launch packages, driven
+by the same parameter file as ``launch/deepforge_sim.launch.py``.
+
+Every node is started as ``<prefix>/lib/deepforge_ros/<name>_node --ros-args -r __ns:=/<ns>
+--params-file config/deepforge.yaml --params-file <run overrides>``, with its output in a log
+file, on an isolated domain. Stopping sends SIGINT (the ROS shutdown path), then SIGTERM, then
+SIGKILL, so no process outlives the graph.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import yaml
+
+DEFAULT_PARAMS = Path(__file__).resolve().parent / "config" / "deepforge.yaml"
+NODE_EXECUTABLES = {"plant": "plant_node", "soft_sensor": "soft_sensor_node",
+                    "mpc": "mpc_node", "recorder": "recorder_node"}
+
+
+def executable(name: str) -> Path:
+    """Where ``ros2 run deepforge_ros <name>`` would find an executable."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = Path(get_package_prefix("deepforge_ros"))
+    except (PackageNotFoundError, KeyError, ValueError) as error:
+        raise FileNotFoundError("package deepforge_ros is not in the ament index "
+                                "(run `make setup` and `source env.sh`)") from error
+    path = prefix / "lib" / "deepforge_ros" / name
+    if not path.exists():
+        raise FileNotFoundError(f"{path} missing: rebuild with `make setup`")
+    return path
+
+
+def write_overrides(path: Path, overrides: dict[str, dict[str, Any]]) -> Path:
+    """A ROS parameter file with ``/**/<node>: ros__parameters:`` sections."""
+    content = {f"/**/{node}": {"ros__parameters": values}
+               for node, values in overrides.items() if values}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(content, sort_keys=True) if content else "{}\n",
+                    encoding="utf-8")
+    return path
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    log: IO[bytes]
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def output(self) -> str:
+        self.log.flush()
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+
+class NodeGraph:
+    """The nodes of one press (one namespace), each in its own process."""
+
+    def __init__(self, log_dir: Path, env: dict[str, str], namespace: str = "press1",
+                 overrides: dict[str, dict[str, Any]] | None = None,
+                 remaps: dict[str, list[str]] | None = None) -> None:
+        self.log_dir = Path(log_dir)
+        self.env = dict(env)
+        self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else "/"
+        self.overrides = overrides or {}
+        self.remaps = remaps or {}
+        self.params_file = write_overrides(self.log_dir / "params.yaml", self.overrides)
+        self.processes: dict[str, NodeProcess] = {}
+        self._starts: dict[str, int] = {}
+
+    def command(self, node: str) -> list[str]:
+        cmd = [str(executable(NODE_EXECUTABLES[node])), "--ros-args", "-r",
+               f"__ns:={self.namespace}", "--params-file", str(DEFAULT_PARAMS),
+               "--params-file", str(self.params_file)]
+        for remap in self.remaps.get(node, []):
+            cmd += ["-r", remap]
+        return cmd
+
+    def start(self, nodes: Iterable[str]) -> None:
+        for node in nodes:
+            if node in self.processes and self.processes[node].running():
+                raise RuntimeError(f"{node} is already running")
+            self._starts[node] = self._starts.get(node, 0) + 1
+            suffix = "" if self._starts[node] == 1 else f".{self._starts[node]}"
+            log_path = self.log_dir / f"{node}{suffix}.log"
+            log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
+            env = self.env | {"PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0"}
+            popen = subprocess.Popen(self.command(node), stdout=log, stderr=subprocess.STDOUT,
+                                     env=env, start_new_session=True)
+            self.processes[node] = NodeProcess(node, popen, log_path, log)
+
+    def wait(self, node: str, timeout: float) -> int | None:
+        """The node's exit code, or None if it still runs after ``timeout`` s."""
+        try:
+            return self.processes[node].popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def wait_for_output(self, node: str, text: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.processes[node].output():
+                return True
+            if not self.processes[node].running():
+                return text in self.processes[node].output()
+            time.sleep(0.05)
+        return False
+
+    def signal(self, node: str, sig: int) -> None:
+        proc = self.processes[node]
+        if proc.running():
+            os.kill(proc.pid, sig)
+
+    def stop(self, node: str, timeout: float = 10.0) -> int:
+        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code."""
+        proc = self.processes[node]
+        for sig, wait_s in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0),
+                            (signal.SIGKILL, 3.0)):
+            if not proc.running():
+                break
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                proc.popen.wait(timeout=wait_s)
+            except subprocess.TimeoutExpired:
+                continue
+        code = proc.popen.wait()
+        proc.log.close()
+        return code
+
+    def stop_all(self, order: Iterable[str] = ("plant", "soft_sensor", "mpc", "recorder")
+                 ) -> dict[str, int]:
+        codes = {}
+        names = [n for n in order if n in self.processes]
+        names += [n for n in self.processes if n not in names]
+        for node in names:
+            codes[node] = self.stop(node)
+        return codes
+
+    def __enter__(self) -> NodeGraph:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
