@@ -7,4 +7,5 @@ EXECUTABLES: dict[str, str] = {
     "plant_node": "sim_plant.plant_node:main",
     "soft_sensor_node": "deepforge_ros.nodes.soft_sensor_node:main",
     "mpc_node": "deepforge_ros.nodes.mpc_node:main",
+    "recorder_node": "deepforge_ros.nodes.recorder_node:main",
 }

@@ -65,3 +65,6 @@
   ros__parameters:
     output_dir: ""            # "" = bags/<run-id> below the working directory
     flush_period_s: 1.0       # a killed recorder loses at most this much (one chunk)
+    compression: zstd         # chunk compression: zstd | lz4 | none
+    extra_topics: ""          # more topics: "name:pkg/msg/Type, ..." (requested best effort)
+    diagnostics_period_s: 1.0

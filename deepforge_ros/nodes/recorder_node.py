@@ -1,0 +1,208 @@
+"""``recorder_node``: every topic of the graph, as received (raw CDR), into a rosbag2-compatible
+MCAP bag (``deepforge_ros.io.bag``).
+
+Subscribes with ``raw=True`` to each topic of ``graph.topics.TOPICS`` (relative names resolve
+in the node's namespace, so one recorder per press; ``/clock`` and ``/diagnostics`` are
+absolute) plus the ``extra_topics``, and writes the bytes with their receive time. Chunks are
+closed by time (``flush_period_s``) and the file always ends in a valid footer, so a recorder
+killed with SIGKILL keeps everything but about the last flush period. On SIGINT or SIGTERM,
+``run_node``'s shutdown path calls ``close``, which finalizes the bag (summary, statistics,
+``metadata.yaml``). Publishes its progress on ``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, cast
+
+from rclpy.clock import Clock, ClockType
+
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.topics import QosSpec
+from deepforge_ros.io.bag import (
+    COMPRESSIONS,
+    CUSTOM_NAMESPACE_KEY,
+    CUSTOM_RUN_ID_KEY,
+    BagError,
+    BagSummary,
+    BagWriter,
+    default_bag_directory,
+)
+from deepforge_ros.io.msgdefs import MessageDefinitionError, normalize_type_name
+from deepforge_ros.nodes.common import (
+    OK,
+    WARN,
+    DeepForgeNode,
+    Param,
+    ParameterError,
+    one_of,
+    qos_profile,
+    run_node,
+)
+
+# A deeper receive queue than the contract's: depth does not affect matching, and a burst
+# (a transient-local history, images while the executor writes a chunk) should not be dropped.
+MIN_RECEIVE_DEPTH = 50
+# What an extra topic is requested with: best effort matches reliable and best-effort publishers.
+EXTRA_TOPIC_QOS = QosSpec("best_effort", "volatile", MIN_RECEIVE_DEPTH)
+FLUSH_CHECKS_PER_PERIOD = 10  # the open chunk's age is checked this often per flush period
+
+
+def parse_extra_topics(text: str) -> list[tuple[str, str]]:
+    """``"name:pkg/msg/Type, name2:pkg/Type"`` -> [(name, "pkg/msg/Type"), ...] ("" = none)."""
+    entries = []
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        name, sep, type_name = item.partition(":")
+        if not sep or not name.strip() or not type_name.strip():
+            raise ValueError(f"extra topic {item!r} is not 'name:pkg/msg/Type'")
+        entries.append((name.strip(), normalize_type_name(type_name.strip())))
+    return entries
+
+
+def _check_extra_topics(value: Any) -> str | None:
+    if not isinstance(value, str):
+        return f"extra_topics must be a string, got {value!r}"
+    try:
+        parse_extra_topics(value)
+    except ValueError as error:
+        return str(error)
+    return None
+
+
+def message_class(type_name: str) -> Any:
+    """The Python class of ``pkg/msg/Type`` (rclpy needs it for the type support, even raw)."""
+    package, name = normalize_type_name(type_name).split("/msg/")
+    try:
+        return getattr(importlib.import_module(f"{package}.msg"), name)
+    except (ImportError, AttributeError):
+        raise ParameterError(f"message type {type_name} is not installed ({package}.msg."
+                             f"{name} does not import)") from None
+
+
+def receive_qos(spec: QosSpec) -> QosSpec:
+    """What the recorder requests for a topic offered with ``spec``: the same reliability and
+    durability (so a transient-local history reaches it), a deeper queue, and no deadline (a
+    requested deadline would refuse publishers that promise none)."""
+    return QosSpec(spec.reliability, spec.durability, max(spec.depth, MIN_RECEIVE_DEPTH))
+
+
+PARAMS = (
+    Param("output_dir", "bag directory (must not exist or be empty); empty = bags/<run-id> "
+          "below the working directory", read_only=True),
+    Param("flush_period_s", "a chunk is written once its oldest message is this old: a killed "
+          "recorder loses at most about this much", 0.01, 60.0),
+    Param("compression", "chunk compression", check=one_of(*COMPRESSIONS), read_only=True),
+    Param("extra_topics", "more topics to record, 'name:pkg/msg/Type' separated by commas "
+          "(requested best effort, volatile)", check=_check_extra_topics, read_only=True),
+    Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
+)
+
+
+class RecorderNode(DeepForgeNode):
+    """Records the graph's topics into one bag; ``close`` finalizes it."""
+
+    def __init__(self) -> None:
+        super().__init__(topics.RECORDER_NODE, PARAMS)
+        self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        self._last_log_ns = 0
+        self._summary: BagSummary | None = None
+        directory = (Path(self.param("output_dir")) if self.param("output_dir")
+                     else default_bag_directory())
+        recorded = [(t.name, t.type, t.qos) for t in topics.TOPICS]
+        recorded += [(name, type_name, EXTRA_TOPIC_QOS)
+                     for name, type_name in parse_extra_topics(self.param("extra_topics"))]
+        classes = {type_name: message_class(type_name) for _, type_name, _ in recorded}
+        try:
+            self.bag = BagWriter(directory, flush_period_s=float(self.param("flush_period_s")),
+                                 compression=str(self.param("compression")),
+                                 custom_data={CUSTOM_NAMESPACE_KEY: self.get_namespace(),
+                                              CUSTOM_RUN_ID_KEY: directory.name})
+        except (BagError, OSError) as error:
+            raise ParameterError(f"output_dir: {error}") from None
+        self._recording = []
+        try:
+            for name, type_name, qos in recorded:
+                resolved = self.resolve_topic_name(name)
+                self.bag.add_topic(resolved, type_name, qos)
+                self._recording.append(self.create_subscription(
+                    classes[type_name], name, self._callback(resolved),
+                    qos_profile(receive_qos(qos)), raw=True))
+        except MessageDefinitionError as error:
+            self.bag.close()
+            raise ParameterError(str(error)) from None
+        # Wall-clock timers: with use_sim_time, a stopped /clock must not stop the flushing.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._flush_timer = self.create_timer(
+            self.bag.flush_period_s / FLUSH_CHECKS_PER_PERIOD, self.bag.flush_if_due,
+            clock=steady)
+        self._diagnostics_timer = self.create_timer(
+            float(self.param("diagnostics_period_s")), self.on_diagnostics, clock=steady)
+        self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
+        print(f"recording to {self.bag.directory}", flush=True)
+        self.get_logger().info(f"recording {len(recorded)} topics to {self.bag.path}")
+
+    def _callback(self, topic: str) -> Callable[[Any], None]:
+        def on_message(data: bytes, info: dict[str, Any]) -> None:
+            self.record(topic, data, info)
+        # rclpy passes the message info to a callback of two arguments (its stubs know only one)
+        return cast(Callable[[Any], None], on_message)
+
+    def record(self, topic: str, data: bytes, info: dict[str, Any]) -> None:
+        """Write one received message. The log time is the receive time on the node's clock
+        (system time, or sim time with use_sim_time), never before the previous one: readers
+        of an unfinalized file expect log times in file order."""
+        now = self.get_clock().now().nanoseconds
+        self._last_log_ns = max(now, self._last_log_ns)
+        self.bag.write(topic, data, self._last_log_ns, int(info.get("source_timestamp") or 0))
+
+    def _reconfigure(self) -> None:
+        self.bag.flush_period_s = float(self.param("flush_period_s"))
+        self._flush_timer.cancel()
+        self._flush_timer = self.create_timer(
+            self.bag.flush_period_s / FLUSH_CHECKS_PER_PERIOD, self.bag.flush_if_due,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def status_values(self) -> dict[str, Any]:
+        """What the recorder has written so far: totals and per-topic messages and bytes."""
+        values: dict[str, Any] = {"path": str(self.bag.path),
+                                  "messages": self.bag.message_count,
+                                  "file_bytes": self.bag.file_size}
+        counts = self.bag.topic_counts()
+        values["payload_bytes"] = sum(b for _, b in counts.values())
+        for name, (count, size) in counts.items():
+            values[f"messages {name}"] = count
+            values[f"bytes {name}"] = size
+        return values
+
+    def on_diagnostics(self) -> None:
+        if self.bag.closed:
+            return
+        level = OK if self.bag.message_count else WARN
+        text = "recording" if self.bag.message_count else "recording, nothing received yet"
+        self.diagnose(level, text, self.status_values(), "bag")
+
+    def close(self) -> None:
+        """Finalize the bag (idempotent). Runs after the context is shut down, so it only
+        touches the file, never the graph."""
+        if self._summary is not None or not hasattr(self, "bag"):
+            return
+        try:
+            self._summary = self.bag.close()
+        except (BagError, OSError) as error:
+            print(f"[recorder] could not finalize {self.bag.path}: {error}", file=sys.stderr)
+            return
+        print(f"bag finalized: {self.bag.directory} ({self._summary.message_count} messages, "
+              f"{self._summary.size_bytes} bytes)", flush=True)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(RecorderNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
