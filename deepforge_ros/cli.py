@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "closed-loop": ("closed_loop", "plant + IR camera + soft sensor + controller, judged on "
                     "the plant"),
     "run": ("run", "the closed loop as a ROS 2 graph of processes, recorded to a bag"),
+    "replay": ("replay", "play a recorded bag back onto the graph with its timing and /clock"),
+    "bag-info": ("bag_info", "what a recorded bag holds (like ros2 bag info)"),
 }
 
 

@@ -12,7 +12,6 @@ killed with SIGKILL keeps everything but about the last flush period. On SIGINT 
 
 from __future__ import annotations
 
-import importlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +30,7 @@ from deepforge_ros.io.bag import (
     BagWriter,
     default_bag_directory,
 )
+from deepforge_ros.io.msg_types import message_class
 from deepforge_ros.io.msgdefs import MessageDefinitionError, normalize_type_name
 from deepforge_ros.nodes.common import (
     OK,
@@ -74,16 +74,6 @@ def _check_extra_topics(value: Any) -> str | None:
     return None
 
 
-def message_class(type_name: str) -> Any:
-    """The Python class of ``pkg/msg/Type`` (rclpy needs it for the type support, even raw)."""
-    package, name = normalize_type_name(type_name).split("/msg/")
-    try:
-        return getattr(importlib.import_module(f"{package}.msg"), name)
-    except (ImportError, AttributeError):
-        raise ParameterError(f"message type {type_name} is not installed ({package}.msg."
-                             f"{name} does not import)") from None
-
-
 def receive_qos(spec: QosSpec) -> QosSpec:
     """What the recorder requests for a topic offered with ``spec``: the same reliability and
     durability (so a transient-local history reaches it), a deeper queue, and no deadline (a
@@ -116,7 +106,10 @@ class RecorderNode(DeepForgeNode):
         recorded = [(t.name, t.type, t.qos) for t in topics.TOPICS]
         recorded += [(name, type_name, EXTRA_TOPIC_QOS)
                      for name, type_name in parse_extra_topics(self.param("extra_topics"))]
-        classes = {type_name: message_class(type_name) for _, type_name, _ in recorded}
+        try:
+            classes = {type_name: message_class(type_name) for _, type_name, _ in recorded}
+        except LookupError as error:
+            raise ParameterError(str(error)) from None
         try:
             self.bag = BagWriter(directory, flush_period_s=float(self.param("flush_period_s")),
                                  compression=str(self.param("compression")),

@@ -1,0 +1,334 @@
+"""`deepforge replay BAG`: play a recorded bag back onto the graph, like ``ros2 bag play``.
+
+Every selected topic gets a publisher of its recorded type with its recorded QoS, and the
+recorded CDR bytes are published as they are (rclpy's ``Publisher.publish`` takes ``bytes`` and
+publishes them raw, so nothing is deserialized), with the recorded spacing of the log times
+divided by ``--rate``. Before the first message the player waits (``--wait-for-subscribers``)
+until every topic has a matched subscriber, so discovery does not eat the first messages.
+
+``/clock``: if the bag recorded ``/clock`` (the plant's sim time) and it is selected, those
+messages are replayed as recorded and no other clock is published: they are the time the
+recorded stamps refer to. Otherwise a clock is generated from the recorded log times (before
+each message and at ``--clock-hz`` in between), so ``use_sim_time`` nodes follow the bag's
+timeline. ``--no-clock`` publishes no ``/clock`` at all.
+
+``--namespace NS`` moves the graph's relative topics (``press/events`` of any recorded press)
+to the namespace NS; ``/clock``, ``/diagnostics`` and topics outside the contract keep their
+names.
+
+``--rerun`` (offline re-run of the soft sensor and MPC with a diff of decisions) is a hook,
+``rerun_decisions``, not implemented yet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.topics import QosSpec
+from deepforge_ros.io.bag import BagError, BagMessage, BagReader, BagSummary
+
+DEFAULT_WAIT_FOR_SUBSCRIBERS_S = 5.0
+DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock's default
+SETTLE_S = 0.2  # after matching: let the subscribers' side of discovery finish too
+ACK_TIMEOUT_S = 5.0  # reliable topics: wait this long for the last messages to be acknowledged
+NODE_NAME = "deepforge_replay"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", help="bag directory (with metadata.yaml or .mcap files) or an "
+                        ".mcap file")
+    parser.add_argument("--rate", type=float, default=1.0,
+                        help="playback speed: recorded spacing / RATE (default 1)")
+    parser.add_argument("--topics", nargs="+", metavar="TOPIC",
+                        help="only these topics: recorded names, or contract names such as "
+                        "press/events (matched in any namespace)")
+    parser.add_argument("--namespace", metavar="NS",
+                        help="publish the graph's relative topics in namespace NS")
+    parser.add_argument("--no-clock", action="store_true",
+                        help="publish no /clock (neither the recorded nor a generated one)")
+    parser.add_argument("--clock-hz", type=float, default=DEFAULT_CLOCK_HZ,
+                        help=f"rate of the generated /clock (default {DEFAULT_CLOCK_HZ:g} Hz)")
+    parser.add_argument("--wait-for-subscribers", type=float,
+                        default=DEFAULT_WAIT_FOR_SUBSCRIBERS_S, metavar="S",
+                        help="wait up to S seconds for every topic to have a subscriber "
+                        f"(default {DEFAULT_WAIT_FOR_SUBSCRIBERS_S:g}; 0 = start at once)")
+    parser.add_argument("--rerun", action="store_true",
+                        help="re-run the soft sensor and MPC offline on the recorded inputs and "
+                        "diff their decisions (not implemented yet)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+# --- what to play -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReplayTopic:
+    """One recorded topic and where and how it is played."""
+
+    recorded: str  # name in the bag
+    output: str  # name it is published on
+    type: str
+    qos: QosSpec
+    message_count: int
+
+
+def retarget(name: str, namespace: str) -> str:
+    """The name of a recorded topic in ``namespace``: a contract topic (``<any ns>/press/events``)
+    moves into it; absolute contract topics and unknown topics keep their name."""
+    relative = sorted((t.name for t in topics.TOPICS if not t.name.startswith("/")),
+                      key=len, reverse=True)
+    for rel in relative:
+        if name == f"/{rel}" or name.endswith(f"/{rel}"):
+            return topics.resolve(rel, namespace)
+    return name
+
+
+def _matches(selector: str, name: str) -> bool:
+    if selector.startswith("/"):
+        return selector.rstrip("/") == name
+    return name == f"/{selector}" or name.endswith(f"/{selector}")
+
+
+def select_topics(summary: BagSummary, selectors: Sequence[str] | None = None,
+                  namespace: str | None = None, clock: bool = True) -> list[ReplayTopic]:
+    """The topics to play: all recorded ones with messages, or those ``selectors`` name
+    (ValueError for a selector that matches none); ``/clock`` only if ``clock``."""
+    recorded = [t for t in summary.topics if t.message_count > 0]
+    if selectors:
+        unmatched = [s for s in selectors if not any(_matches(s, t.name) for t in recorded)]
+        if unmatched:
+            names = ", ".join(t.name for t in recorded) or "none"
+            raise ValueError(f"no recorded topic matches {', '.join(unmatched)} (recorded with "
+                             f"messages: {names})")
+        recorded = [t for t in recorded if any(_matches(s, t.name) for s in selectors)]
+    if not clock:
+        recorded = [t for t in recorded if t.name != topics.CLOCK.name]
+    return [ReplayTopic(t.name, retarget(t.name, namespace) if namespace is not None else t.name,
+                        t.type, t.qos, t.message_count) for t in recorded]
+
+
+def schedule_offset_s(log_time_ns: int, first_log_time_ns: int, rate: float) -> float:
+    """When (s after the start) a message recorded at ``log_time_ns`` is published."""
+    return (log_time_ns - first_log_time_ns) / 1e9 / rate
+
+
+# --- playing ----------------------------------------------------------------------------------
+
+
+@dataclass
+class ReplayReport:
+    """What a replay published."""
+
+    bag: str
+    rate: float
+    clock: str  # "recorded", "generated" or "none"
+    published: dict[str, int] = field(default_factory=dict)  # per output topic
+    clock_messages: int = 0  # generated ones
+    bag_duration_s: float = 0.0
+    wall_s: float = 0.0
+    waited_for_subscribers_s: float = 0.0
+    without_subscriber: list[str] = field(default_factory=list)
+    interrupted: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def replay(reader: BagReader, plan: Sequence[ReplayTopic], *, rate: float = 1.0,
+           generate_clock: bool = True, clock_hz: float = DEFAULT_CLOCK_HZ,
+           wait_for_subscribers_s: float = DEFAULT_WAIT_FOR_SUBSCRIBERS_S,
+           node: Any = None) -> ReplayReport:
+    """Publish the planned topics of ``reader`` with their recorded timing scaled by ``rate``.
+
+    ``generate_clock``: publish a /clock from the log times unless the plan replays the
+    recorded /clock. ``node``: an rclpy node to publish from (default: one is created, which
+    needs ``rclpy.init`` to have been called)."""
+    import rclpy
+    from rclpy.duration import Duration
+    from rosgraph_msgs.msg import Clock
+
+    from deepforge_ros.io.msg_types import message_class
+    from deepforge_ros.nodes.common import qos_profile
+
+    if not rate > 0:
+        raise ValueError(f"--rate must be > 0, got {rate}")
+    if not clock_hz > 0:
+        raise ValueError(f"--clock-hz must be > 0, got {clock_hz}")
+    replays_clock = any(t.output == topics.CLOCK.name for t in plan)
+    mode = "recorded" if replays_clock else ("generated" if generate_clock else "none")
+    report = ReplayReport(str(reader.path), rate, mode,
+                          published={t.output: 0 for t in plan},
+                          bag_duration_s=reader.summary.duration_ns / 1e9)
+    own_node = node is None
+    if own_node:
+        node = rclpy.create_node(NODE_NAME)
+    try:
+        publishers = {t.recorded: node.create_publisher(message_class(t.type), t.output,
+                                                        qos_profile(t.qos)) for t in plan}
+        outputs = {t.recorded: t.output for t in plan}
+        clock_pub = (node.create_publisher(Clock, topics.CLOCK.name,
+                                           qos_profile(topics.CLOCK.qos))
+                     if mode == "generated" else None)
+        report.waited_for_subscribers_s, report.without_subscriber = _wait_for_subscribers(
+            {t.output: publishers[t.recorded] for t in plan if t.output != topics.CLOCK.name},
+            wait_for_subscribers_s)
+
+        def publish_clock(time_ns: int) -> None:
+            if clock_pub is not None:
+                msg = Clock()
+                msg.clock.sec, msg.clock.nanosec = divmod(int(time_ns), 1_000_000_000)
+                clock_pub.publish(msg)
+                report.clock_messages += 1
+
+        start = time.monotonic()
+        first_ns: int | None = None
+        clock_period = 1.0 / clock_hz
+        try:
+            for message in reader.messages([t.recorded for t in plan]):
+                if first_ns is None:
+                    first_ns = message.log_time_ns
+                due = start + schedule_offset_s(message.log_time_ns, first_ns, rate)
+                while (now := time.monotonic()) < due and rclpy.ok(context=node.context):
+                    if clock_pub is not None:
+                        publish_clock(first_ns + int((now - start) * rate * 1e9))
+                    time.sleep(min(due - now, clock_period))
+                if not rclpy.ok(context=node.context):  # SIGTERM: rclpy shut the context down
+                    report.interrupted = True
+                    break
+                publish_clock(message.log_time_ns)
+                publishers[message.topic].publish(message.data)
+                report.published[outputs[message.topic]] += 1
+        except KeyboardInterrupt:
+            report.interrupted = True
+        report.wall_s = time.monotonic() - start
+        if not report.interrupted:
+            for topic in plan:
+                if topic.qos.reliability == "reliable":
+                    publishers[topic.recorded].wait_for_all_acked(
+                        Duration(seconds=ACK_TIMEOUT_S))
+    finally:
+        if own_node:
+            node.destroy_node()
+    return report
+
+
+def _wait_for_subscribers(publishers: dict[str, Any], timeout_s: float
+                          ) -> tuple[float, list[str]]:
+    """Wait until every publisher has a matched subscription (or the timeout); returns the time
+    waited and the topics still without one."""
+    start = time.monotonic()
+    deadline = start + max(timeout_s, 0.0)
+    lonely = sorted(n for n, p in publishers.items() if p.get_subscription_count() == 0)
+    while lonely and time.monotonic() < deadline:
+        time.sleep(0.02)
+        lonely = [n for n in lonely if publishers[n].get_subscription_count() == 0]
+    if len(lonely) < len(publishers):
+        time.sleep(SETTLE_S)
+    return time.monotonic() - start, lonely
+
+
+# --- the --rerun hook -------------------------------------------------------------------------
+
+# The recorded messages an offline re-run needs: the soft sensor's inputs and outputs and the
+# MPC's inputs and decisions (relative contract names, matched in any namespace).
+RERUN_TOPICS: tuple[str, ...] = (topics.IR_IMAGE.name, topics.PRESS_EVENTS.name,
+                                 topics.SURFACE_TEMPERATURE.name, topics.FIELDS.name,
+                                 topics.WAIT_TIME_CMD.name, topics.GROUND_TRUTH.name)
+
+
+def decode(message: BagMessage) -> Any:
+    """The rclpy message object of a recorded message."""
+    from rclpy.serialization import deserialize_message
+
+    from deepforge_ros.io.msg_types import message_class
+
+    return deserialize_message(message.data, message_class(message.type))
+
+
+def recorded_inputs(reader: BagReader, names: Iterable[str] = RERUN_TOPICS
+                    ) -> Iterator[tuple[BagMessage, Any]]:
+    """The recorded messages of ``names`` (contract names, any namespace), decoded, in
+    log-time order: what ``rerun_decisions`` feeds to the soft sensor and MPC."""
+    wanted = list(names)
+    selected = [t.name for t in reader.summary.topics if any(_matches(n, t.name) for n in wanted)]
+    for message in reader.messages(selected):
+        yield message, decode(message)
+
+
+def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, Any]:
+    """Hook for ``deepforge replay --rerun``: re-run the soft sensor and the MPC offline on the
+    recorded inputs (``recorded_inputs``: IR frames and press events in, in log-time order) and
+    return a diff of their decisions against the recorded contours, fields and wait-time
+    commands (a JSON-able dict; ``run`` prints it). Not implemented yet."""
+    raise NotImplementedError("deepforge replay --rerun is not implemented yet "
+                              "(deepforge_ros.commands.replay.rerun_decisions)")
+
+
+# --- the command ------------------------------------------------------------------------------
+
+
+def format_report(report: ReplayReport) -> str:
+    lines = [f"replayed {report.bag} at rate {report.rate:g}: {sum(report.published.values())} "
+             f"messages in {report.wall_s:.2f} s (bag duration {report.bag_duration_s:.2f} s), "
+             f"/clock {report.clock}"
+             + (f" ({report.clock_messages} messages)" if report.clock == "generated" else "")]
+    width = max((len(n) for n in report.published), default=0)
+    for name, count in report.published.items():
+        lines.append(f"  {name:<{width}}  {count}")
+    if report.without_subscriber:
+        lines.append(f"no subscriber after {report.waited_for_subscribers_s:.1f} s: "
+                     f"{', '.join(report.without_subscriber)}")
+    if report.interrupted:
+        lines.append("interrupted before the end of the bag")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        reader = BagReader(args.bag)
+    except BagError as error:
+        print(f"deepforge replay: {error}", file=sys.stderr)
+        return 1
+    with reader:
+        for note in reader.summary.notes:
+            print(f"deepforge replay: note: {note}", file=sys.stderr)
+        if args.rerun:
+            try:
+                result = rerun_decisions(reader, args)
+            except NotImplementedError as error:
+                print(f"deepforge replay: {error}", file=sys.stderr)
+                return 2
+            print(json.dumps(result, indent=2, default=str))
+            return 0
+        try:
+            plan = select_topics(reader.summary, args.topics, args.namespace,
+                                 clock=not args.no_clock)
+            if not args.rate > 0 or not args.clock_hz > 0:
+                raise ValueError("--rate and --clock-hz must be > 0")
+        except ValueError as error:
+            print(f"deepforge replay: {error}", file=sys.stderr)
+            return 2
+        import rclpy
+
+        rclpy.init(args=None)
+        try:
+            report = replay(reader, plan, rate=args.rate, generate_clock=not args.no_clock,
+                            clock_hz=args.clock_hz,
+                            wait_for_subscribers_s=args.wait_for_subscribers)
+        except LookupError as error:
+            print(f"deepforge replay: {error}", file=sys.stderr)
+            return 1
+        finally:
+            rclpy.try_shutdown()
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(format_report(report))
+    return 130 if report.interrupted else 0
