@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -31,7 +32,15 @@ from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Phase
 from deepforge_ros.graph.press import CommandGate, PressLimits
 from deepforge_ros.ir.image import ENCODINGS
 from deepforge_ros.nodes import convert
-from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node
+from deepforge_ros.nodes.common import (
+    OK,
+    WARN,
+    DeepForgeNode,
+    Param,
+    one_of,
+    qos_profile,
+    run_node,
+)
 
 NS = 1_000_000_000
 SCENARIOS = (*SUITES, "custom")
@@ -93,11 +102,15 @@ class PlantNode(DeepForgeNode):
         self.stop = threading.Event()
         self.done = threading.Event()
         self.clock_pub = self.create_publisher(Clock, topics.CLOCK.name,
-                                               _qos(topics.CLOCK))
+                                               qos_profile(topics.CLOCK.qos))
         self.image_pub = self.publisher(topics.IR_IMAGE, Image)
         self.event_pub = self.publisher(topics.PRESS_EVENTS, PressEvent)
         self.truth_pub = self.publisher(topics.GROUND_TRUTH, MicrostructureField)
-        self.subscription(topics.WAIT_TIME_CMD, WaitTimeCommand, self.on_command)
+        # Volatile: a restarted press must not act on commands kept from before its restart.
+        self.command_sub = self.create_subscription(
+            WaitTimeCommand, topics.WAIT_TIME_CMD.name, self.on_command,
+            qos_profile(replace(topics.WAIT_TIME_CMD.qos, durability="volatile")))
+        self.command_topic = self.command_sub.topic_name
         self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
         self.add_post_set_parameters_callback(lambda _c: self._reconfigure())
         press = self.get_namespace().strip("/").replace("/", "-") or "press"
@@ -222,8 +235,11 @@ class PlantNode(DeepForgeNode):
                        if space == ns}
             matched = all(pub.get_subscription_count() >= self.count_subscribers(pub.topic_name)
                           for pub in (self.image_pub, self.event_pub, self.truth_pub))
-            if set(expected) <= present and matched:
-                time.sleep(0.3)  # let the last matches settle
+            # The controller's endpoints exist (created before its warm-up), so its command
+            # publisher is being matched to the recorder while it warms up.
+            controller = self.count_publishers(self.command_topic) >= ("mpc" in expected)
+            if set(expected) <= present and matched and controller:
+                time.sleep(0.5)  # let the last matches settle
                 return
             time.sleep(0.05)
         if expected and not self.stop.is_set():
@@ -325,12 +341,6 @@ class PlantNode(DeepForgeNode):
 
 def _three(value: float) -> tuple[float, float, float]:
     return (value, value, value)
-
-
-def _qos(topic: topics.Topic) -> Any:
-    from deepforge_ros.nodes.common import qos_profile
-
-    return qos_profile(topic.qos)
 
 
 def main(args: list[str] | None = None) -> int:

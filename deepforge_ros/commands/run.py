@@ -54,16 +54,16 @@ def parse_param(text: str) -> tuple[str, str, Any]:
     return node, name, yaml.safe_load(value)
 
 
-def bag_messages(bag_dir: Path) -> Iterator[tuple[str, str, bytes, int]]:
-    """(topic, type, cdr, log time ns) of every message of a bag directory, in log order."""
-    from mcap.reader import make_reader
+def bag_messages(bag: Path) -> Iterator[tuple[str, str, bytes, int]]:
+    """(topic, type, cdr, log time ns) of every message of a bag, in log-time order."""
+    from deepforge_ros.io.bag import BagReader
 
-    for path in sorted(bag_dir.glob("*.mcap")):
-        with open(path, "rb") as handle:
-            reader = make_reader(handle)
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
-                yield (channel.topic, schema.name if schema else "", message.data,
-                       message.log_time)
+    reader = BagReader(bag)
+    try:
+        for message in reader.messages():
+            yield message.topic, message.type, message.data, message.log_time_ns
+    finally:
+        reader.close()
 
 
 def run(args: argparse.Namespace) -> int:

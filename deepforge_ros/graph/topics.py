@@ -42,8 +42,12 @@ class Topic:
 SENSOR_DATA = QosSpec("best_effort", "volatile", 5)
 RELIABLE = QosSpec("reliable", "volatile", 10)
 LATCHED_EVENTS = QosSpec("reliable", "transient_local", 50)
+# Per-stroke results are reliable *and* kept (transient local) by their publisher: a recorder
+# or a restarted controller whose endpoints are matched a moment after a message was sent
+# (discovery takes 60-250 ms, more on a loaded host) still receives it.
+RESULTS = QosSpec("reliable", "transient_local", 10)
 # The press expects a command per stroke; the deadline (wall time) lets it see a silent MPC.
-COMMANDS = QosSpec("reliable", "volatile", 10, deadline_s=30.0)
+COMMANDS = QosSpec("reliable", "transient_local", 10, deadline_s=30.0)
 CLOCK_QOS = QosSpec("best_effort", "volatile", 1)  # rclpy's ClockQoS
 
 IR_IMAGE = Topic("ir_camera/image", "sensor_msgs/msg/Image", SENSOR_DATA,
@@ -51,14 +55,14 @@ IR_IMAGE = Topic("ir_camera/image", "sensor_msgs/msg/Image", SENSOR_DATA,
 PRESS_EVENTS = Topic("press/events", "deepforge_msgs/msg/PressEvent", LATCHED_EVENTS,
                      "transport, stroke start/end, wait end, quench, abort")
 SURFACE_TEMPERATURE = Topic("deepforge/surface_temperature",
-                            "deepforge_msgs/msg/SurfaceTemperature", RELIABLE,
+                            "deepforge_msgs/msg/SurfaceTemperature", RESULTS,
                             "the 32-point contour extracted at each stroke start")
-FIELDS = Topic("deepforge/fields", "deepforge_msgs/msg/MicrostructureField", RELIABLE,
+FIELDS = Topic("deepforge/fields", "deepforge_msgs/msg/MicrostructureField", RESULTS,
                "the soft sensor's predicted six fields y_k")
 WAIT_TIME_CMD = Topic("press/wait_time_cmd", "deepforge_msgs/msg/WaitTimeCommand", COMMANDS,
                       "the MPC's wait-time command wt_k with its plan")
 GROUND_TRUTH = Topic("plant/ground_truth/fields", "deepforge_msgs/msg/MicrostructureField",
-                     RELIABLE, "the FE plant's true fields y_k (simulation only)")
+                     RESULTS, "the FE plant's true fields y_k (simulation only)")
 GRAIN_SIZE_IMAGE = Topic("deepforge/grain_size_image", "sensor_msgs/msg/Image",
                          QosSpec("best_effort", "volatile", 1),
                          "predicted grain size as an rgb8 colour map (for Foxglove)")

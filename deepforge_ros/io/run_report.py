@@ -112,6 +112,8 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]]) -> dict[str, Press
     classes: dict[str, Any] = {}
     for topic_name, type_name, cdr, log_ns in messages:
         namespace, name = split_topic(topic_name)
+        if name.startswith("/"):
+            continue  # /clock, /diagnostics: shared by every press of the domain
         press = presses.setdefault(namespace, PressReport(namespace))
         press.counts[name] = press.counts.get(name, 0) + 1
         if name not in (topics.PRESS_EVENTS.name, topics.WAIT_TIME_CMD.name,

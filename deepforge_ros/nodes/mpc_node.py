@@ -62,8 +62,19 @@ class MPCNode(DeepForgeNode):
         self.subscription(topics.FIELDS, MicrostructureField, self.on_fields)
         self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
+        self._warm_up()  # after the endpoints exist, so discovery runs meanwhile
         self.get_logger().info(f"MPC ready: {self.decider.mpc.settings.optimizer} on model "
                                f"{self.sensor.model_id}")
+
+    def _warm_up(self) -> None:
+        """One throw-away decision, so the first real one does not pay for torch's lazy
+        initialization (hundreds of ms)."""
+        import numpy as np
+
+        from deepforge_ros.control.mpc import History
+
+        contour = np.full(layout.N_CONTOUR, 1100.0, dtype=np.float32)
+        self.decider.mpc.plan(History([contour], [], 10.0))
 
     def _settings(self, v: dict[str, Any]) -> MPCSettings:
         up = float(v["upsetting_time_s"])

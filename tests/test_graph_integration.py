@@ -1,0 +1,133 @@
+"""The node graph across processes: plant, soft sensor, MPC and recorder nodes, each its own
+OS process, on this test run's isolated domain (conftest), one lockstep cycle of the paper's
+disturbance case, judged from the recorded bag."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepforge_ros import layout
+from deepforge_ros.commands.run import bag_messages
+from deepforge_ros.control.closed_loop import PAPER_CASE, ClosedLoop
+from deepforge_ros.control.mpc import MPCSettings
+from deepforge_ros.graph import topics
+from deepforge_ros.io import run_report
+from deepforge_ros.launching import NodeGraph
+from deepforge_ros.model.inference import SoftSensor
+
+NAMESPACE = "press1"
+NODES = ("recorder", "mpc", "soft_sensor", "plant")
+# Per lockstep cycle: events 1 + 3 x 3 + 1; frames at s0, s1, s2 and before the quench.
+EXPECTED_PER_CYCLE = {
+    topics.PRESS_EVENTS.name: 11, topics.IR_IMAGE.name: 4, topics.SURFACE_TEMPERATURE.name: 3,
+    topics.FIELDS.name: 3, topics.GROUND_TRUTH.name: 3, topics.WAIT_TIME_CMD.name: 3,
+    topics.GRAIN_SIZE_IMAGE.name: 3,
+}
+
+
+def run_graph(root: Path, encoding: str = "32FC1") -> Path:
+    """One lockstep cycle of the paper's case; returns the bag directory."""
+    bag = root / "bag"
+    overrides = {
+        "plant": {"mode": "lockstep", "scenario": "paper", "cycles": 1,
+                  "image_encoding": encoding, "exit_when_done": True,
+                  "expected_nodes": ["soft_sensor", "mpc", "recorder"], "graph_wait_s": 60.0},
+        "soft_sensor": {"use_sim_time": True},
+        "mpc": {"use_sim_time": True},
+        "recorder": {"output_dir": str(bag)},
+    }
+    with NodeGraph(root / "logs", dict(os.environ), NAMESPACE, overrides) as graph:
+        graph.start(NODES)
+        code = graph.wait("plant", 180.0)
+        logs = {n: p.output()[-3000:] for n, p in graph.processes.items()}
+        assert code == 0, f"plant_node did not finish cleanly ({code}):\n{logs}"
+        time.sleep(0.5)
+        codes = graph.stop_all(order=("soft_sensor", "mpc", "recorder"))
+    assert all(c == 0 for c in codes.values()), (codes, logs)
+    assert any(bag.glob("*.mcap")), f"no bag written: {logs['recorder']}"
+    return bag
+
+
+@pytest.fixture(scope="module")
+def bag_32fc1(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return run_graph(tmp_path_factory.mktemp("graph32"))
+
+
+@pytest.fixture(scope="module")
+def report(bag_32fc1: Path) -> run_report.CycleReport:
+    presses = run_report.read_run(bag_messages(bag_32fc1))
+    assert list(presses) == [f"/{NAMESPACE}"]
+    [cycle] = presses[f"/{NAMESPACE}"].cycles.values()
+    return cycle
+
+
+def test_a_lockstep_cycle_gives_three_commands_and_fields_for_each_stroke(
+        report: run_report.CycleReport) -> None:
+    assert report.quenched and not report.aborted
+    assert sorted(report.commands) == [1, 2, 3]
+    assert sorted(report.predicted) == [1, 2, 3] and sorted(report.truth) == [1, 2, 3]
+    assert not any(c.fallback for c in report.commands.values())
+    assert report.applied_waits_s[1] == PAPER_CASE.forced_first_wait_s  # the disturbance
+    for k in (2, 3):
+        assert report.applied_waits_s[k] == report.commands[k].wait_time_s
+        assert not report.default_waits[k]
+
+
+def test_the_graph_takes_the_library_closed_loop_decisions(
+        report: run_report.CycleReport) -> None:
+    """Same plant, camera noise stream, model and controller as `deepforge closed-loop`:
+    the processes must reproduce its waits and its verdict on the plant."""
+    reference = ClosedLoop(SoftSensor.load(), MPCSettings()).run(PAPER_CASE, "mpc")
+    assert [report.applied_waits_s[k] for k in (1, 2, 3)] == reference.waits_s
+    truth = report.truth[3].data[layout.GRAIN_SIZE]
+    np.testing.assert_allclose(truth, reference.final_grain_um, rtol=1e-5)
+    assert MPCSettings().spec.met(truth) == reference.spec_met
+
+
+def test_the_bag_decodes_with_rosbags_and_counts_match_what_was_published(
+        bag_32fc1: Path) -> None:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag_32fc1]) as reader:
+        counts: Counter[str] = Counter()
+        for connection, _, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            counts[connection.topic] += 1
+            if connection.msgtype == "deepforge_msgs/msg/WaitTimeCommand":
+                assert msg.workpiece_id.startswith(NAMESPACE)
+                assert len(msg.planned_wait_times_s) == 4 - msg.stroke_index
+        types = {c.topic: c.msgtype for c in reader.connections}
+    for name, expected in EXPECTED_PER_CYCLE.items():
+        absolute = topics.resolve(name, NAMESPACE)
+        assert counts[absolute] == expected, (name, counts)
+        assert types[absolute] == topics.topic_by_name(name).type
+    assert counts[topics.CLOCK.name] == 7  # lockstep: a tick per transport, stroke and wait
+    assert counts[topics.DIAGNOSTICS.name] >= 1
+
+
+def test_soft_sensor_fields_agree_with_the_ground_truth(report: run_report.CycleReport) -> None:
+    """Within a few times the shipped model's test-split MAE (models/README.md: temperature
+    1.3 C, grain size 0.31 um, recrystallized fraction 0.006) on contours extracted from noisy
+    IR frames (2 K), not from the plant's true surface."""
+    limits = {layout.TEMPERATURE: 6.0, layout.RECRYSTALLIZED_FRACTION: 0.03,
+              layout.GRAIN_SIZE: 1.5, layout.EQPLAST: 0.01}
+    for k in (1, 2, 3):
+        error = np.abs(report.predicted[k].data - report.truth[k].data).mean(axis=(1, 2))
+        for channel, limit in limits.items():
+            assert error[channel] < limit, (k, layout.CHANNELS[channel], error[channel])
+
+
+def test_a_16uc1_camera_feed_gives_the_same_decisions(
+        report: run_report.CycleReport, tmp_path: Path) -> None:
+    bag = run_graph(tmp_path, "16UC1")
+    [raw] = run_report.read_run(bag_messages(bag))[f"/{NAMESPACE}"].cycles.values()
+    assert [raw.commands[k].planned_wait_times_s for k in (1, 2, 3)] == [
+        report.commands[k].planned_wait_times_s for k in (1, 2, 3)]
+    assert [raw.applied_waits_s[k] for k in (1, 2, 3)] == [
+        report.applied_waits_s[k] for k in (1, 2, 3)]
