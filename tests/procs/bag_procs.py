@@ -2,7 +2,8 @@
 
 `publish NAMESPACE COUNT`: COUNT known messages on every topic of the contract (in NAMESPACE),
   once every publisher has matched a subscriber; prints one JSON line per message published
-  (topic, index, sha256 of the CDR bytes) and waits until reliable data is acknowledged.
+  (topic, index, sha256 and size of the CDR bytes), then "published", and stays until its
+  stdin is closed.
 `write DIRECTORY FLUSH_PERIOD_S`: a BagWriter writing a PressEvent every 5 ms until killed;
   prints "index log_time_ns" after each write has returned.
 `listen SPEC_JSON`: raw subscriptions on the topics of SPEC_JSON ({topic: [reliability,
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import select
 import sys
 import time
 from pathlib import Path
@@ -121,15 +123,14 @@ def publish(namespace: str, count: int) -> int:
         for topic in topics.TOPICS:
             data = sample_cdr(topic.type, index)
             publishers[topic.name].publish(data)  # raw bytes: exactly what we print
-            print(json.dumps({"topic": topic.name, "index": index, "sha256": digest(data)}),
-                  flush=True)
+            print(json.dumps({"topic": topic.name, "index": index, "sha256": digest(data),
+                              "size": len(data)}), flush=True)
             time.sleep(0.01)  # best-effort topics: give the subscriber time to take each one
-    from rclpy.duration import Duration
-
-    for topic in topics.TOPICS:
-        if topic.qos.reliability == "reliable":
-            publishers[topic.name].wait_for_all_acked(Duration(seconds=5.0))
-    time.sleep(0.2)
+    print("published", flush=True)
+    # Stay (so reliable data can still be repaired) until the test closes our stdin.
+    while time.monotonic() < deadline + TIMEOUT_S:
+        if select.select([sys.stdin], [], [], 0.05)[0] and not sys.stdin.read(1):
+            break
     node.destroy_node()
     return 0
 
