@@ -2,10 +2,15 @@
 SHELL := /bin/bash
 ENV := source ./env.sh
 
-.PHONY: setup test test-slow lint doctor closed-loop clean
+.PHONY: setup demo test test-slow lint doctor closed-loop clean
 
 setup:
 	@bash scripts/setup.sh
+
+## The main job: the closed loop as a ROS 2 graph (plant, soft sensor, MPC, recorder as separate
+## processes) on the paper's disturbance case, recorded to bags/<run-id>/.
+demo: setup
+	@$(ENV) && deepforge run
 
 ## Lint, type-check and run the test suite (what CI runs).
 test: setup lint

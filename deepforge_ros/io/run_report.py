@@ -188,7 +188,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         for c in press["cycles"]:
             applied = "/".join(_fmt(w) for w in c["waits_applied_s"])
             commanded = "/".join(_fmt(w) for w in c["waits_commanded_s"])
-            mpc = c["mpc_predicted_max_grain_a_um"][0]
+            mpc = next((v for v in reversed(c["mpc_predicted_max_grain_a_um"]) if v is not None),
+                       None)  # the last decision's prediction of the final field
             lines.append(
                 f"  {c['workpiece_id']:<16} {applied:<19} {commanded:<18} "
                 f"{_fmt(mpc, 1):>6} / {_fmt(c.get('predicted_max_grain_a_um'), 1):>6} / "
@@ -200,10 +201,11 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _fmt(value: float | None, digits: int = 0) -> str:
+def _fmt(value: float | None, digits: int = -1) -> str:
+    """A number with ``digits`` decimals (-1: as short as exact), "-" for none."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
-    return f"{value:.{digits}f}" if digits else f"{value:g}"
+    return f"{value:.{digits}f}" if digits >= 0 else f"{value:g}"
 
 
 def _fmt_stats(stats: dict[str, float]) -> str:

@@ -1,0 +1,143 @@
+"""Offline re-run of the soft sensor and the controller on a recorded run (``deepforge replay
+BAG --rerun``): the recorded IR frames and press events go through the same ``Estimator`` and
+``Decider`` the nodes use, in the recorded (log-time) order, and the re-computed contours,
+fields and wait-time commands are compared with the recorded ones.
+
+With the same checkpoint and settings the decisions are identical: what the graph did is
+reproducible from its bag. With another checkpoint or settings (``--checkpoint``, a retrained
+model) the diff shows what would have changed. Time inside the estimator (the grace period of
+a late frame) runs on the recorded receive times.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
+from deepforge_ros.graph import topics
+from deepforge_ros.graph.data import Command, Contour, Fields, Frame, Source
+from deepforge_ros.graph.decider import Decider
+from deepforge_ros.graph.estimator import Estimator, Predictor
+from deepforge_ros.ir import ContourExtractionSettings
+from deepforge_ros.ir.image import ImageDecodeError, decode_temperature_image
+
+NS = 1_000_000_000
+
+
+@dataclass
+class _Press:
+    estimator: Estimator
+    decider: Decider
+    recorded_commands: dict[tuple[str, int], Command] = field(default_factory=dict)
+    recorded_contours: dict[tuple[str, int], Contour] = field(default_factory=dict)
+    recorded_fields: dict[tuple[str, int], Fields] = field(default_factory=dict)
+    commands: dict[tuple[str, int], Command] = field(default_factory=dict)
+    contours: dict[tuple[str, int], Contour] = field(default_factory=dict)
+    fields: dict[tuple[str, int], Fields] = field(default_factory=dict)
+    frames_rejected: int = 0
+
+
+@dataclass(frozen=True)
+class RerunSettings:
+    raw_scale: float = 10.0
+    raw_offset: float = 1000.0
+    extraction: ContourExtractionSettings = field(default_factory=ContourExtractionSettings)
+    mpc: MPCSettings = field(default_factory=MPCSettings)
+
+
+def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
+          settings: RerunSettings | None = None) -> dict[str, Any]:
+    """Re-run on (namespace, contract topic name, rclpy message, log time ns) in log order;
+    returns the per-press diff (JSON-ready)."""
+    from deepforge_ros.nodes import convert
+
+    s = settings or RerunSettings()
+    presses: dict[str, _Press] = {}
+
+    def press(namespace: str) -> _Press:
+        if namespace not in presses:
+            presses[namespace] = _Press(
+                Estimator(predictor, s.extraction),
+                Decider(WaitTimeMPC(predictor, s.mpc), predictor.model_id))
+        return presses[namespace]
+
+    def feed(p: _Press, contours: list[Contour], fields: list[Fields]) -> None:
+        for contour in contours:
+            p.contours[(contour.workpiece_id, contour.contour_index)] = contour
+            for command in p.decider.on_contour(contour):
+                p.commands[(command.workpiece_id, command.stroke_index)] = command
+        for item in fields:
+            p.fields[(item.workpiece_id, item.stroke_index)] = item
+
+    for namespace, name, msg, log_ns in messages:
+        p = press(namespace)
+        now = log_ns / NS
+        if name == topics.IR_IMAGE.name:
+            try:
+                image = decode_temperature_image(msg.encoding, msg.height, msg.width, msg.step,
+                                                 bool(msg.is_bigendian), msg.data, s.raw_scale,
+                                                 s.raw_offset)
+            except ImageDecodeError:
+                p.frames_rejected += 1
+                continue
+            feed(p, p.estimator.on_frame(Frame(convert.stamp_ns(msg.header.stamp), image),
+                                         now), [])
+        elif name == topics.PRESS_EVENTS.name:
+            event = convert.event_from_msg(msg)
+            contours, fields = p.estimator.on_event(event, now)
+            feed(p, contours, fields)
+            for command in p.decider.on_event(event):
+                p.commands[(command.workpiece_id, command.stroke_index)] = command
+        elif name == topics.WAIT_TIME_CMD.name:
+            command = convert.command_from_msg(msg)
+            p.recorded_commands.setdefault((command.workpiece_id, command.stroke_index), command)
+        elif name == topics.SURFACE_TEMPERATURE.name:
+            contour = convert.contour_from_msg(msg)
+            p.recorded_contours.setdefault((contour.workpiece_id, contour.contour_index), contour)
+        elif name == topics.FIELDS.name:
+            recorded = convert.fields_from_msg(msg)
+            if recorded.source == Source.SOFT_SENSOR:
+                p.recorded_fields.setdefault((recorded.workpiece_id, recorded.stroke_index),
+                                             recorded)
+        feed(p, p.estimator.poll(now), [])
+    for p in presses.values():
+        feed(p, p.estimator.poll(float("inf")), [])
+    return {"model_id": predictor.model_id,
+            "presses": {ns or "/": _diff(p) for ns, p in presses.items()},
+            "identical": all(_diff(p)["identical"] for p in presses.values()) and bool(presses)}
+
+
+def _diff(p: _Press) -> dict[str, Any]:
+    decisions = []
+    for key in sorted(set(p.recorded_commands) | set(p.commands)):
+        old, new = p.recorded_commands.get(key), p.commands.get(key)
+        decisions.append({
+            "workpiece_id": key[0], "stroke_index": key[1],
+            "recorded": list(old.planned_wait_times_s) if old else None,
+            "rerun": list(new.planned_wait_times_s) if new else None,
+            "recorded_fallback": old.fallback if old else None,
+            "rerun_fallback": new.fallback if new else None,
+            "recorded_model_id": old.model_id if old else None,
+            "same": bool(old and new and old.planned_wait_times_s == new.planned_wait_times_s
+                         and old.fallback == new.fallback),
+        })
+    contour_diff = [float(np.abs(p.contours[k].temperature_c - c.temperature_c).max())
+                    for k, c in p.recorded_contours.items() if k in p.contours]
+    field_diff = [float(np.abs(p.fields[k].data - f.data).max())
+                  for k, f in p.recorded_fields.items() if k in p.fields]
+    missing = (len(p.recorded_contours) - len(contour_diff),
+               len(p.recorded_fields) - len(field_diff))
+    return {
+        "decisions": decisions,
+        "contours": {"compared": len(contour_diff), "missing": missing[0],
+                     "max_abs_diff_c": max(contour_diff, default=0.0)},
+        "fields": {"compared": len(field_diff), "missing": missing[1],
+                   "max_abs_diff": max(field_diff, default=0.0)},
+        "frames_rejected": p.frames_rejected,
+        "identical": bool(decisions) and all(d["same"] for d in decisions)
+        and not any(missing),
+    }
