@@ -9,7 +9,7 @@
 `listen SPEC_JSON`: raw subscriptions on the topics of SPEC_JSON ({topic: [reliability,
   durability, depth, expected count, type]}); prints "ready", then, once every expected count is
   reached (or after a timeout), one JSON line per message received (topic, sha256, size,
-  receive time ns), and exits 0 only if every count was reached.
+  receive time ns, and the time a Clock carries), and exits 0 only if every count was reached.
 Every process gives up after a timeout so that a broken graph fails a test instead of hanging.
 """
 
@@ -164,15 +164,21 @@ def listen(spec_json: str) -> int:
     received: list[dict[str, Any]] = []
     counts = dict.fromkeys(spec, 0)
 
-    def callback(topic: str) -> Any:
+    def callback(topic: str, type_name: str) -> Any:
         def on_message(data: bytes, info: dict[str, Any]) -> None:
             counts[topic] += 1
-            received.append({"topic": topic, "sha256": digest(data), "size": len(data),
-                             "t_ns": info["received_timestamp"]})
+            entry = {"topic": topic, "sha256": digest(data), "size": len(data),
+                     "t_ns": info["received_timestamp"]}
+            if type_name == "rosgraph_msgs/msg/Clock":
+                from rclpy.serialization import deserialize_message
+
+                clock = deserialize_message(data, message_class(type_name)).clock
+                entry["clock_ns"] = clock.sec * 1_000_000_000 + clock.nanosec
+            received.append(entry)
         return on_message
 
     for topic, (reliability, durability, depth, _, type_name) in spec.items():
-        node.create_subscription(message_class(type_name), topic, callback(topic),
+        node.create_subscription(message_class(type_name), topic, callback(topic, type_name),
                                  _profile(reliability, durability, depth), raw=True)
     print("ready", flush=True)
     deadline = time.monotonic() + TIMEOUT_S
