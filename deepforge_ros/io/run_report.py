@@ -49,6 +49,7 @@ class CycleReport:
     scenario: str = ""
     applied_waits_s: dict[int, float] = field(default_factory=dict)
     default_waits: dict[int, bool] = field(default_factory=dict)
+    wait_sources: dict[int, str] = field(default_factory=dict)  # WAIT_END detail
     commands: dict[int, Command] = field(default_factory=dict)
     latency_ms: dict[int, float] = field(default_factory=dict)
     predicted: dict[int, Fields] = field(default_factory=dict)
@@ -65,6 +66,7 @@ class CycleReport:
             "workpiece_id": self.workpiece_id, "scenario": self.scenario,
             "waits_applied_s": [self.applied_waits_s.get(k) for k in range(1, n + 1)],
             "waits_default": [self.default_waits.get(k) for k in range(1, n + 1)],
+            "wait_sources": [self.wait_sources.get(k) for k in range(1, n + 1)],
             "waits_commanded_s": [c.wait_time_s if (c := self.commands.get(k)) else None
                                   for k in range(1, n + 1)],
             "fallbacks": sum(c.fallback for c in self.commands.values()),
@@ -148,6 +150,7 @@ def _apply_event(press: PressReport, event: Event, log_ns: int) -> None:
     elif event.phase == Phase.WAIT_END:
         cycle.applied_waits_s[event.stroke_index] = event.wait_time_s
         cycle.default_waits[event.stroke_index] = event.wait_time_is_default
+        cycle.wait_sources[event.stroke_index] = event.detail
     elif event.phase == Phase.QUENCH:
         cycle.quenched = True
     elif event.phase == Phase.CYCLE_ABORTED:
@@ -249,7 +252,8 @@ def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None =
         outline_field_a(row[2], spec, "black")
         row[2].set_title("soft sensor - true (um)", fontsize=9)
         waits = [cycle.applied_waits_s.get(k, 0.0) for k in range(1, layout.N_STROKES + 1)]
-        colors = ["grey" if cycle.default_waits.get(k) else "tab:blue"
+        colors = ["tab:orange" if "forced" in cycle.wait_sources.get(k, "")
+                  else "grey" if cycle.default_waits.get(k) else "tab:blue"
                   for k in range(1, layout.N_STROKES + 1)]
         row[3].bar(["wt1", "wt2", "wt3"], waits, color=colors)
         met = spec.met(true)
