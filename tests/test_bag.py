@@ -183,7 +183,7 @@ def test_metadata_yaml_is_rosbag2_version_9(
 
 def test_offered_qos_text_is_what_rosbag2_writes() -> None:
     """yaml-cpp's block style of rosbag2 Jazzy (policies as strings, durations {sec, nsec})."""
-    text = dump_yaml([offered_qos_profile(topics.WAIT_TIME_CMD.qos)])
+    text = dump_yaml([offered_qos_profile(QosSpec("reliable", "volatile", 10, deadline_s=30))])
     assert text == (
         "- history: keep_last\n"
         "  depth: 10\n"

@@ -12,6 +12,7 @@ import pytest
 
 from deepforge_ros.commands.bag_info import format_qos, format_size, format_time
 from deepforge_ros.graph import topics
+from deepforge_ros.graph.topics import QosSpec
 from deepforge_ros.io.bag import BagWriter, offered_qos_profile
 from tests.procs.bag_procs import sample_cdr
 
@@ -55,8 +56,8 @@ def test_text_report(bag: Path) -> None:
     text = result.stdout
     assert ("Topic: /press1/press/events        | Type: deepforge_msgs/msg/PressEvent      | "
             "Count: 5 | Serialization Format: cdr") in text
-    assert "QoS: reliable, transient_local, keep_last 50" in text
-    assert "QoS: reliable, volatile, keep_last 10, deadline 30 s" in text
+    for topic in (topics.PRESS_EVENTS, topics.WAIT_TIME_CMD, topics.IR_IMAGE):
+        assert f"QoS: {format_qos((offered_qos_profile(topic.qos),))}" in text
     assert "Count: 0" in text  # the image topic was registered but got nothing
 
 
@@ -106,5 +107,8 @@ def test_formatting_helpers() -> None:
     assert format_size(3 * 1024**3) == "3.0 GiB"
     assert format_time(T0_NS) == "Dec 13 2026 07:15:00.123456789 UTC (1797146100.123456789)"
     assert format_qos(()) == "unknown"
-    assert format_qos((offered_qos_profile(topics.IR_IMAGE.qos),)) == (
+    assert format_qos((offered_qos_profile(QosSpec("best_effort", "volatile", 5)),)) == (
         "best_effort, volatile, keep_last 5")
+    command = offered_qos_profile(QosSpec("reliable", "transient_local", 10, deadline_s=30.0))
+    assert format_qos((command, command)) == (
+        "reliable, transient_local, keep_last 10, deadline 30 s (first of 2 publishers)")
