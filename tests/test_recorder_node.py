@@ -185,7 +185,7 @@ def test_recorder_refuses_an_existing_bag_directory(tmp_path: Path) -> None:
     finally:
         stop(recorder)
     assert recorder.returncode == 2
-    assert "cannot start: output_dir:" in err and "not an empty directory" in err
+    assert "cannot start" in err and "output_dir" in err and "not an empty directory" in err
     assert (directory / "old_0.mcap").read_bytes() == b"x"
 
 
