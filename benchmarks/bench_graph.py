@@ -113,8 +113,10 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
                     time.sleep(0.005)
                     continue
                 key = (event.workpiece_id, event.stroke_index)
+                deadline = time.monotonic() + 10.0
                 with lock:
-                    lock.wait_for(lambda key=key: key in arrived, timeout=10.0)
+                    while key not in arrived and time.monotonic() < deadline:
+                        lock.wait(timeout=0.01)
                 if key in arrived:
                     latency[event.stroke_index].append((arrived[key] - sent) * 1000.0)
                     solve_ms[event.stroke_index].append(solve[key])

@@ -4,6 +4,7 @@ descriptors (defaults from ``config/deepforge.yaml``, validated at start and on 
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -87,7 +88,8 @@ class Param:
                 return f"{self.name} = {value} is below its minimum {self.low}"
             if self.high is not None and value > self.high:
                 return f"{self.name} = {value} is above its maximum {self.high}"
-        return self.check(value) if self.check else None
+        reason = self.check(value) if self.check else None
+        return f"{self.name} {reason}" if reason else None
 
     def descriptor(self, default: Any) -> ParameterDescriptor:
         desc = ParameterDescriptor(name=self.name, description=self.description,
@@ -191,18 +193,20 @@ def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = 
     A refused parameter or a failed start is printed as one clear line and exits non-zero."""
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: DeepForgeNode | None = None
-    code = 0
     try:
-        node = factory()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterError, FileNotFoundError, ValueError) as error:
-        print(f"[{getattr(factory, '__name__', 'node')}] cannot start: {error}", file=sys.stderr)
-        code = 2
+        try:
+            node = factory()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return 0
+        except Exception as error:  # noqa: BLE001 - any failed start is one clear line, exit 2
+            name = getattr(factory, "__name__", "node")
+            print(f"[{name}] cannot start: {type(error).__name__}: {error}", file=sys.stderr)
+            return 2
+        with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
+            rclpy.spin(node)
     finally:
         if node is not None:
             node.close()
             node.destroy_node()
         rclpy.try_shutdown()
-    return code
+    return 0
