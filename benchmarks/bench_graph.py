@@ -62,7 +62,7 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
 
     names = {topics.resolve(t.name, NAMESPACE): t for t in (topics.IR_IMAGE, topics.PRESS_EVENTS)}
     with BagReader(bag) as reader:
-        recorded = [m for m in reader.messages(list(names))]
+        recorded = list(reader.messages(list(names)))
     rclpy.init()
     node = rclpy.create_node("bench_press", namespace=NAMESPACE)
     image_pub = node.create_publisher(Image, topics.IR_IMAGE.name,
