@@ -11,6 +11,9 @@ the 11 top-face nodes (equally spaced in radius). The last section uses real pla
 from __future__ import annotations
 
 import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -494,3 +497,153 @@ def test_observable_contour_of_a_noisy_predicted_state_is_defined() -> None:
     contours = observable_contours_of_states(noisy, 50.0, 150.0)
     assert np.all(np.isfinite(contours))
     assert np.abs(contours - result.observed_contours_c[1:]).mean() < 2.0
+
+
+# --- regression: the extraction against stored reference contours ----------------------------
+#
+# ``tests/data/contour_reference.npz`` holds the contours (and geometry) that the extractor gave
+# on a fixed set of frames when it was made. Any change to the extractor must reproduce them to
+# within numerical noise. The frames are not stored: they are rendered here from stored plant
+# surfaces (``surface_polyline`` of s0..s3 of seeded plant cycles across the Table 1 space) and
+# the synthetic test parts, with seeded noise and dead pixels, so the file stays small and the
+# test does not depend on later plant recalibrations. A fingerprint of every frame guards
+# against a changed camera. Regenerate (only with an extractor known to be right):
+# `python -m tests.test_camera_contour --write-reference`.
+
+REFERENCE = Path(__file__).with_name("data") / "contour_reference.npz"
+REFERENCE_CONTOUR_TOLERANCE_K = 0.05
+REFERENCE_GEOMETRY_TOLERANCE_PX = 0.01
+REFERENCE_STRATEGIES = (
+    Strategy(1200.0, 10.0, (0.1,) * 3, (10.0,) * 3),
+    Strategy(1180.0, 10.0, (0.1,) * 3, (30.0, 10.0, 10.0)),
+    Strategy(1300.0, 10.0, (0.1,) * 3, (60.0,) * 3),
+    Strategy(1100.0, 10.0, (0.1,) * 3, (1.0,) * 3),
+    Strategy(1250.0, 30.0, (0.05, 0.15, 0.05), (5.0, 45.0, 20.0)),
+    Strategy(1150.0, 0.0, (0.15, 0.05, 0.15), (45.0, 3.0, 30.0)),
+)
+# Frame variants: changes to CLEAN, extraction settings, whether dead pixels are added.
+REFERENCE_VARIANTS: dict[str, tuple[dict[str, Any], dict[str, Any], bool]] = {
+    "clean": ({}, {}, False),
+    "noise2": ({"noise_sigma_k": 2.0}, {}, False),
+    "noise5": ({"noise_sigma_k": 5.0}, {}, False),
+    "die": ({"die_temperature_c": 250.0, "noise_sigma_k": 1.0}, {}, False),
+    "dead": ({"noise_sigma_k": 2.0}, {"max_invalid_fraction": 1e-3}, True),
+    "offset": ({"axis_offset_px": -23.3, "look_at_height_mm": 55.0, "noise_sigma_k": 1.0}, {},
+               False),
+    "el40": ({"elevation_deg": 40.0, "noise_sigma_k": 1.0}, {"elevation_deg": 40.0}, False),
+    "scale": ({"px_per_mm": 1.5, "width_px": 400, "height_px": 320, "look_at_height_mm": 45.0,
+               "noise_sigma_k": 1.0}, {"px_per_mm": 1.5}, False),
+    "noblur": ({"blur_sigma_px": 0.0}, {}, False),
+    "t4": ({"wavelength_um": None, "noise_sigma_k": 2.0}, {"wavelength_um": None}, False),
+}
+_GEOMETRY_FIELDS = ("axis_col", "bottom_row", "top_row", "height_px", "top_radius_px",
+                    "bottom_radius_px")
+
+
+def _plant_surfaces() -> list[tuple[FloatArray, FloatArray, FloatArray]]:
+    """Surfaces (r_mm, z_mm, T_C) of s0..s3 of every reference strategy. Runs the plant (a few
+    seconds): only to write the reference, which stores them."""
+    out = []
+    plant = Plant()
+    for strategy in REFERENCE_STRATEGIES:
+        state = plant.start(strategy.oven_temperature_c, strategy.transport_time_s)
+        out.append(surface_polyline(plant.mesh, state.coords, state.temperature_c))
+        for k in range(3):
+            plant.stroke(state, strategy.upsetting_times_s[k])
+            plant.wait(state, strategy.wait_times_s[k])
+            out.append(surface_polyline(plant.mesh, state.coords, state.temperature_c))
+    return out
+
+
+def _reference_frames(n_plant_states: int) -> list[tuple[int, str, int]]:
+    """(surface index, variant, seed) of every reference frame: each plant state clean and
+    noisy; all variants on the s0..s3 of the first strategy and s2, s3 of the 1100 C one
+    (1.5 px/mm only on barrels: the billet does not fit the frame); the synthetic parts."""
+    frames = []
+    for i in range(n_plant_states):
+        frames += [(i, "clean", 0), (i, "noise2" if i % 8 < 4 else "noise5", 0)]
+    for i in (0, 1, 2, 3, 14, 15):
+        for variant in ("die", "dead", "offset", "el40", "noblur", "t4", "scale"):
+            if not (variant == "scale" and i % 4 == 0):
+                frames.append((i, variant, 0))
+    frames += [(n_plant_states, "clean", 0), (n_plant_states + 1, "clean", 0),
+               (n_plant_states, "noise5", 0), (n_plant_states + 1, "noise5", 0)]
+    return [(i, v, seed + 1 + j) for j, (i, v, seed) in enumerate(frames)]
+
+
+def _reference_frame(
+    surface: tuple[FloatArray, FloatArray, FloatArray], variant: str, seed: int
+) -> tuple[npt.NDArray[np.float32], ContourExtractionSettings]:
+    camera, extraction, dead = REFERENCE_VARIANTS[variant]
+    img = render_ir_image(*surface, dataclasses.replace(CLEAN, **camera),
+                          np.random.default_rng(seed))
+    if dead:  # 40 dead pixels anywhere (on the part, its edge or the background), NaN or inf
+        rng = np.random.default_rng(seed + 10_000)
+        rows = rng.integers(0, img.shape[0], 40)
+        cols = rng.integers(0, img.shape[1], 40)
+        img[rows[:20], cols[:20]] = np.nan
+        img[rows[20:], cols[20:]] = np.inf
+    return img, ContourExtractionSettings(**extraction)
+
+
+def _fingerprint(img: npt.NDArray[np.float32]) -> FloatArray:
+    finite = img[np.isfinite(img)].astype(np.float64)
+    return np.array([finite.size, finite.sum(), np.sum(finite**2), np.sum(finite > 500.0)])
+
+
+def write_contour_reference(path: Path = REFERENCE) -> None:
+    """Extract every reference frame with the current extractor and store the results."""
+    plant = _plant_surfaces()
+    surfaces = [*plant, CYLINDER.surface(), BARREL.surface()]
+    frames = _reference_frames(len(plant))
+    contours, geometry, ok, prints = [], [], [], []
+    for i, variant, seed in frames:
+        img, settings = _reference_frame(surfaces[i], variant, seed)
+        contour, quality = extract_contour(img, settings)
+        contours.append(contour)
+        geometry.append([getattr(quality, name) for name in _GEOMETRY_FIELDS])
+        ok.append(quality.ok)
+        prints.append(_fingerprint(img))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        path, plant_surfaces=np.array(plant),
+        frame_surface=np.array([f[0] for f in frames]),
+        frame_variant=np.array([f[1] for f in frames]),
+        frame_seed=np.array([f[2] for f in frames]), contours=np.array(contours),
+        geometry=np.array(geometry), ok=np.array(ok), fingerprints=np.array(prints),
+        geometry_fields=np.array(_GEOMETRY_FIELDS))
+
+
+def test_extraction_reproduces_the_reference_contours() -> None:
+    """Every reference frame (s0..s3 of six plant cycles across Table 1, clean and noisy, with
+    dead pixels, a warm die in view, an off-centre axis, 40 deg elevation, 1.5 px/mm, no blur,
+    T^4 radiometry; the synthetic parts) gives the stored contour to 0.05 K and geometry to
+    0.01 px: a faster extractor must not change the results beyond numerical noise."""
+    ref = np.load(REFERENCE)
+    assert tuple(ref["geometry_fields"]) == _GEOMETRY_FIELDS
+    surfaces = [*(tuple(s) for s in ref["plant_surfaces"]), CYLINDER.surface(), BARREL.surface()]
+    worst_k, worst_px = 0.0, 0.0
+    for j, (i, variant, seed) in enumerate(zip(ref["frame_surface"], ref["frame_variant"],
+                                               ref["frame_seed"], strict=True)):
+        img, settings = _reference_frame(surfaces[i], str(variant), int(seed))
+        np.testing.assert_allclose(
+            _fingerprint(img), ref["fingerprints"][j], rtol=1e-6,
+            err_msg=f"frame {j} ({variant}) renders differently from when the reference was "
+                    "made: the camera changed, so the stored contours no longer apply")
+        contour, quality = extract_contour(img, settings)
+        geometry = np.array([getattr(quality, name) for name in _GEOMETRY_FIELDS])
+        np.testing.assert_allclose(contour, ref["contours"][j], rtol=0.0,
+                                   atol=REFERENCE_CONTOUR_TOLERANCE_K,
+                                   err_msg=f"frame {j} ({variant}, surface {i})")
+        np.testing.assert_allclose(geometry, ref["geometry"][j], rtol=0.0,
+                                   atol=REFERENCE_GEOMETRY_TOLERANCE_PX,
+                                   err_msg=f"frame {j} ({variant}, surface {i})")
+        assert quality.ok == ref["ok"][j], f"frame {j} ({variant}, surface {i})"
+        worst_k = max(worst_k, float(np.max(np.abs(contour - ref["contours"][j]))))
+        worst_px = max(worst_px, float(np.max(np.abs(geometry - ref["geometry"][j]))))
+    print(f"largest difference from the reference: {worst_k:.2e} K, {worst_px:.2e} px")
+
+
+if __name__ == "__main__" and "--write-reference" in sys.argv:
+    write_contour_reference()
+    print(f"wrote {REFERENCE}")
