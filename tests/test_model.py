@@ -3,6 +3,7 @@ evaluation and inference, on a tiny dataset of real (coarse-mesh) plant cycles."
 
 from __future__ import annotations
 
+import itertools
 import json
 import zipfile
 from dataclasses import replace
@@ -22,6 +23,7 @@ from deepforge_ros.model.checkpoint import (
     save_checkpoint,
 )
 from deepforge_ros.model.evaluate import evaluate
+from deepforge_ros.model.frozen import FrozenNetwork
 from deepforge_ros.model.inference import SoftSensor, decision_inputs, validate_inputs
 from deepforge_ros.model.network import NetworkConfig, build_network
 from deepforge_ros.model.train import TrainSettings, mean_loss, resume_path, train
@@ -314,14 +316,16 @@ def test_predict_matches_network_and_validates(trained: Path, dataset: Dataset) 
     assert np.array_equal(out, sensor.predict(c, r))  # deterministic
     # A single sample is a batch of 1 (equal up to float rounding: kernels depend on B).
     np.testing.assert_allclose(sensor.predict(c[2], r[2]), out[2:3], rtol=1e-5, atol=1e-4)
-    # Same as the training path (normalize -> network -> denormalize).
+    # Same as the training path (normalize -> torch network -> denormalize), up to float
+    # rounding: predict runs the frozen numpy copy of the network.
     prepared = mdata.prepare(dataset)
     norm = prepared.normalization
     cc, rr = torch.from_numpy(c), torch.from_numpy(r)
     with torch.inference_mode():
         ref = norm.physical_outputs(sensor.network(norm.contours(cc, (cc != 0).any(2)),
                                                    norm.strategy(rr, (rr != 0).any(2))))
-    np.testing.assert_array_equal(out, ref.numpy())
+    _, scale = norm.lo_and_scale("output")
+    assert float((np.abs(out - ref.numpy()) / scale[:, None, None]).max()) < 1e-5
 
     def bad(contours: np.ndarray, strategy: np.ndarray, message: str) -> None:
         with pytest.raises(ValueError, match=message):
@@ -345,6 +349,109 @@ def test_predict_matches_network_and_validates(trained: Path, dataset: Dataset) 
     contour_without_row[0, 0] = c[2, 0]
     bad(contour_without_row, r, "row is absent")
     assert validate_inputs(c, r)[0].shape == (3, 3, 32)
+
+
+@pytest.mark.parametrize("config", [
+    NetworkConfig(),
+    NetworkConfig(conv_channels=(4, 6), kernel_size=5, gru_hidden=8, hidden_sizes=(64, 32),
+                  relu_after_gru=True),
+    NetworkConfig(conv_channels=(5,), kernel_size=1, gru_hidden=3, hidden_sizes=(7,)),
+])
+def test_frozen_network_equals_the_torch_network(config: NetworkConfig) -> None:
+    """The numpy copy computes the torch module's function (float rounding only), for the
+    reference architecture and variants; and its factorized form is the same function."""
+    net = build_network(config, seed=1).eval()
+    frozen = FrozenNetwork(net)
+    generator = torch.Generator().manual_seed(0)
+    for batch in (1, 3, 40):
+        contours = torch.rand(batch, 3, 32, generator=generator)
+        contours[0, 0] = 0.0  # an absent contour
+        strategy = torch.rand(batch, 9, generator=generator)
+        with torch.inference_mode():
+            ref = net(contours, strategy).reshape(batch, -1).numpy()
+        out = frozen.forward(contours.numpy(), strategy.numpy())
+        assert out.dtype == np.float32 and out.shape == ref.shape
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-5)
+    # Shared encodings and an output subset: the same numbers.
+    index = np.array([2, 0, 0, 1, 2])
+    subset = frozen.output_subset([5, 0, 1385, 700])
+    pre = frozen.encode(contours[:3].numpy())[index]
+    pre += frozen.strategy_part(strategy[:5].numpy())
+    part = frozen.decode(pre, subset)
+    with torch.inference_mode():
+        full = net(contours[index], strategy[:5]).reshape(5, -1).numpy()
+    np.testing.assert_allclose(part, full[:, subset.indices], rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="output indices"):
+        frozen.output_subset([1386])
+
+
+def test_encode_decode_equals_predict_and_validates(trained: Path, dataset: Dataset) -> None:
+    sensor = SoftSensor.load(trained)
+    rows = mdata.strategy_rows(dataset)
+    _, contours = mdata.select_contours(dataset)
+    windows = np.stack([decision_inputs(k, contours[i], rows[i])[0]
+                        for i in range(3) for k in (1, 2, 3)])  # 9 distinct windows
+    strategy = np.stack([decision_inputs(k, contours[i], rows[i])[1]
+                         for i in range(3) for k in (1, 2, 3)])
+    index = np.array([8, 8, 3, 0, 5, 8])
+    r = strategy[index].copy()
+    r[:2, 2, 1] = [7.0, 55.0]  # other candidate waits of the same window
+    encoding = sensor.encode(windows)
+    full = sensor.decode(encoding, r, index)
+    expected = sensor.predict(windows[index], r)
+    _, scale = sensor.normalization.lo_and_scale("output")
+    assert full.shape == (6, 6, 21, 11)
+    assert float((np.abs(full - expected) / scale[:, None, None]).max()) < 1e-5
+    grain_a = np.flatnonzero(np.arange(1386) // 231 == layout.GRAIN_SIZE)[::7]
+    part = sensor.decode(encoding, r, index, grain_a)
+    assert part.shape == (6, len(grain_a))
+    np.testing.assert_allclose(part, expected.reshape(6, -1)[:, grain_a], rtol=0, atol=1e-4)
+    assert np.array_equal(part, sensor.decode(encoding, r, index, grain_a))  # deterministic
+    with pytest.raises(ValueError, match="contour_index"):
+        sensor.decode(encoding, r, index + 1)
+    with pytest.raises(ValueError, match="contour_index"):
+        sensor.decode(encoding, r, index[:-1])
+    with pytest.raises(ValueError, match="row is absent"):  # k = 3 windows with k = 1 rows
+        sensor.decode(encoding, strategy[[0, 0]], np.array([2, 0]))
+    with pytest.raises(ValueError, match="outside"):
+        sensor.encode(np.where(np.arange(32) == 3, 5000.0, windows))
+    assert not encoding.pre_activation.flags.writeable
+
+
+def test_row_check_scalar_and_vector_paths_agree() -> None:
+    """The small-batch row check on Python floats accepts exactly what the vectorized one
+    accepts (every presence pattern, with good and bad values), with the same flags."""
+    from deepforge_ros.model import inference
+
+    good = [0.1, 10.0, 5.0]
+    values = [good, [0.1, 10.0, 0.0], [0.0, 10.0, 0.0], [0.1, -1.0, 0.0], [0.1, 0.0, 0.0],
+              [0.1, np.nan, 0.0], [np.inf, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 3.0]]
+    for rows in itertools.product(values, repeat=3):
+        sample = np.array([rows], dtype=np.float32)
+        batch = np.repeat(sample, inference._SCALAR_ROWS + 1, axis=0)  # the vectorized path
+        scalar = inference._row_flags_scalar(sample)
+        if scalar is None:  # the vectorized path rejects it too, naming the problem
+            with pytest.raises(ValueError, match=r"strategy_rows\[0"):
+                inference.check_rows(batch)
+            continue
+        present, first = inference.check_rows(batch)
+        assert np.array_equal(scalar[0], present[:1]) and np.array_equal(scalar[1], first[:1])
+
+
+def test_predict_restores_the_blas_thread_count(trained: Path, dataset: Dataset) -> None:
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    sensor = SoftSensor.load(trained)
+    rows = mdata.strategy_rows(dataset)
+    _, contours = mdata.select_contours(dataset)
+    c, r = decision_inputs(3, contours[0], rows[0])
+    with threadpool_limits(2, user_api="blas"):
+        before = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+        one = sensor.predict(c, r)
+        assert [i["num_threads"] for i in threadpool_info()
+                if i["user_api"] == "blas"] == before
+        sensor.num_threads = 2
+        np.testing.assert_allclose(sensor.predict(c, r), one, rtol=0, atol=1e-3)
 
 
 def test_default_checkpoint_lookup_names_the_places(monkeypatch: pytest.MonkeyPatch,

@@ -10,10 +10,12 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from deepforge_ros import layout
 from deepforge_ros.control import History, MPCSettings, WaitTimeMPC
 from deepforge_ros.control.mpc import grid_combinations
+from deepforge_ros.model.inference import SoftSensor, validate_inputs
 from deepforge_ros.spec import PartSpec
 
 SPEC = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=35.0, safety_margin_um=1.0,
@@ -69,7 +71,17 @@ def test_grid_finds_the_exact_optimum(k: int) -> None:
 def test_prefixes_are_predicted_once_per_level() -> None:
     predictor = AnalyticPredictor()
     WaitTimeMPC(predictor, MPCSettings(spec=SPEC)).plan(history(1))
-    assert predictor.calls == [12, 144, 1728]
+    # One batched call per stroke, then the chosen plan's final state once in full.
+    assert predictor.calls == [12, 144, 1728, 1]
+
+
+def test_replaced_settings_take_effect() -> None:
+    """The MPC node reconfigures by replacing ``settings``: the grid and field A follow."""
+    mpc = WaitTimeMPC(AnalyticPredictor(), MPCSettings(spec=SPEC))
+    mpc.settings = MPCSettings(spec=SPEC, grid_step_s=10.0, wait_bounds_s=(10.0, 60.0))
+    plan = mpc.plan(history(2))
+    assert plan.status == "optimal over 36 grid candidates"
+    assert all(w % 10.0 == 0.0 for w in plan.wait_times_s)
 
 
 def test_dual_annealing_is_never_better_than_grid() -> None:
@@ -119,3 +131,67 @@ def test_settings_are_validated() -> None:
         MPCSettings(spec=SPEC, optimizer="bogus")
     with pytest.raises(ValueError, match="no multiple"):
         MPCSettings(spec=SPEC, wait_bounds_s=(6.0, 9.0))
+
+
+# --------------------------------------------------------------------------- shipped model
+class TorchReference:
+    """The shipped soft sensor as it was called before the frozen numpy path: validate,
+    normalize, the torch network (one thread), denormalize."""
+
+    def __init__(self, sensor: SoftSensor) -> None:
+        self.sensor = sensor
+
+    def predict(self, contours_c, strategy_rows):  # type: ignore[no-untyped-def]
+        c, r = (torch.from_numpy(a) for a in validate_inputs(contours_c, strategy_rows))
+        norm = self.sensor.normalization
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                out = self.sensor.network(norm.contours(c, (c != 0).any(2)),
+                                          norm.strategy(r, (r != 0).any(2)))
+                return norm.physical_outputs(out).numpy()
+        finally:
+            torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def paper_histories() -> list[History]:
+    """The paper case's three decision points (plant + camera), and two disturbed first
+    decisions (cold oven, long transport; hot oven, no transport)."""
+    from benchmarks.bench_mpc import histories
+    from sim_plant.process import Plant
+
+    out = histories()
+    plant = Plant()
+    for oven, transport in ((1160.0, 30.0), (1220.0, 0.0)):
+        state = plant.start(oven, transport)
+        out.append(History([state.observed_contours_c[0]], [], transport, f"oven {oven}"))
+    return out
+
+
+def test_grid_decisions_equal_the_torch_reference(paper_histories: list[History]) -> None:
+    """The factorized rollouts (shared encodings, grain-only last stroke, frozen network) make
+    the same decisions as the plain torch path on the shipped model, with the same costs, and
+    predict the same grain sizes within float rounding."""
+    sensor = SoftSensor.load()
+    fast = WaitTimeMPC(sensor, MPCSettings(optimizer="grid"))
+    reference = WaitTimeMPC(TorchReference(sensor), MPCSettings(optimizer="grid"))
+    for h in paper_histories:
+        a, b = fast.plan(h), reference.plan(h)
+        assert not a.fallback and not b.fallback, (a.status, b.status)
+        assert a.wait_times_s == b.wait_times_s, h
+        assert a.cost == b.cost and a.violations == b.violations
+        assert a.max_grain_size_um == pytest.approx(b.max_grain_size_um, abs=1e-4)
+        assert a.predicted_final is not None and b.predicted_final is not None
+        np.testing.assert_allclose(a.predicted_final, b.predicted_final, rtol=1e-6, atol=1e-4)
+        assert len(a.predicted_contours_c) == len(b.predicted_contours_c) == 3 - h.k
+        for p, q in zip(a.predicted_contours_c, b.predicted_contours_c, strict=True):
+            np.testing.assert_allclose(p, q, rtol=0, atol=1e-3)
+    # Every candidate of a first decision: the same violation counts.
+    contours, _ = fast._checked_contours(paper_histories[0])
+    waits, violations, best, _, _ = fast._rollout_tree(paper_histories[0], contours)
+    ref_waits, ref_violations, ref_best, _, _ = reference._rollout_tree(paper_histories[0],
+                                                                        contours)
+    assert np.array_equal(waits, ref_waits) and best == ref_best
+    assert np.array_equal(violations, ref_violations)

@@ -10,12 +10,21 @@ each predicted state's surface temperatures into the next prediction. The cost i
 with waits normalized to the Table 1 range. Two optimizers:
 
 - ``grid``: the exact optimum over the wait grid (multiples of ``grid_step_s`` within the
-  bounds). Rollouts are evaluated as batched tensors level by level, so a shared prefix (the
-  same wt_k for all its continuations) is predicted once: decision 1 costs 12 + 144 + 1728
-  network evaluations in three batched calls. Ties go to the shorter waits (lexicographically,
-  current wait first).
+  bounds). Rollouts are evaluated as batches level by level, so a shared prefix (the same
+  wt_k for all its continuations) is predicted once: decision 1 costs 12 + 144 + 1728 network
+  evaluations in three batched calls. Ties go to the shorter waits (lexicographically, current
+  wait first).
 - ``dual_annealing``: the paper's reference, scipy's dual annealing with the paper's settings,
-  waits rounded to the grid inside the objective.
+  waits rounded to the grid inside the objective (memoized on the grid).
+
+Both evaluate candidates with the same exact shortcuts of a factorized predictor
+(``FactorizedPredictor``, which ``SoftSensor`` is): the contour branch of the network runs once
+per distinct contour window (at a level of the grid's tree, the continuations of a prefix
+share its contours: 144 encodings for 1728 candidates at decision 1), the last level computes
+only the grain size inside field A (209 of the 1386 outputs) and no contour, and the chosen
+plan's final state is then computed in full once. So the comparison of the two measures the
+search, not two ways of calling the network. A predictor with ``predict`` only gets the same
+results through ``predict`` (no shortcuts).
 
 Bad history (a missing or non-finite contour, a stroke out of order) never raises out of
 ``plan``: it yields a fallback plan (``fallback=True``, the press's default waits) with the
@@ -30,7 +39,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -38,7 +47,7 @@ from scipy.optimize import dual_annealing
 
 from deepforge_ros import layout
 from deepforge_ros.ir import observable_contours_of_states
-from deepforge_ros.model.inference import decision_inputs
+from deepforge_ros.model.inference import decision_contours, decision_rows
 from deepforge_ros.spec import PartSpec, load_spec
 
 FloatArray = npt.NDArray[np.float64]
@@ -51,6 +60,39 @@ class Predictor(Protocol):
 
     def predict(self, contours_c: npt.ArrayLike, strategy_rows: npt.ArrayLike
                 ) -> npt.NDArray[np.float32]: ...
+
+
+@runtime_checkable
+class FactorizedPredictor(Protocol):
+    """A predictor split at the contour branch (``SoftSensor.encode`` / ``decode``):
+    ``decode(encode(c), r, index, outputs)`` equals ``predict(c[index], r)`` restricted to the
+    flat ``outputs`` (all when None), up to float rounding. The encoding is opaque here."""
+
+    def encode(self, contours_c: npt.ArrayLike) -> Any: ...
+
+    def decode(self, encoding: Any, strategy_rows: npt.ArrayLike,
+               contour_index: npt.ArrayLike, outputs: npt.ArrayLike | None = None
+               ) -> npt.NDArray[np.float32]: ...
+
+
+class PredictOnly:
+    """``FactorizedPredictor`` for a predictor with ``predict`` only: the encoding is the
+    contours themselves; ``decode`` predicts every sample in full (same results, no savings)."""
+
+    def __init__(self, predictor: Predictor) -> None:
+        self.predictor = predictor
+
+    def encode(self, contours_c: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        return np.asarray(contours_c, dtype=np.float32)
+
+    def decode(self, encoding: npt.NDArray[np.float32], strategy_rows: npt.ArrayLike,
+               contour_index: npt.ArrayLike, outputs: npt.ArrayLike | None = None
+               ) -> npt.NDArray[np.float32]:
+        states = np.asarray(self.predictor.predict(encoding[np.asarray(contour_index)],
+                                                   strategy_rows), dtype=np.float32)
+        if outputs is None:
+            return states
+        return states.reshape(len(states), -1)[:, np.asarray(outputs, dtype=np.intp)]
 
 
 def nodal_contour(states: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
@@ -161,7 +203,9 @@ class Plan:
     stroke_index: int
     wait_times_s: list[float]  # wt_k..wt_3; the first is the one to apply now
     predicted_final: npt.NDArray[np.float32] | None  # (6, 21, 11) predicted y_3
-    predicted_contours_c: list[npt.NDArray[np.floating]]  # predicted s_k..s_3 of the plan
+    # The predicted contours s_k..s_2 that the plan's later predictions were fed (none at
+    # decision 3: s_3 feeds no prediction, so it is not computed).
+    predicted_contours_c: list[npt.NDArray[np.floating]]
     cost: float
     violations: float
     wait_cost: float
@@ -181,13 +225,30 @@ class WaitTimeMPC:
         self.predictor = predictor
         self.settings = settings or MPCSettings()
         self.contour_from_state = contour_from_state
-        self._mask = self.settings.spec.mask
+        self._model: FactorizedPredictor = (predictor if isinstance(predictor, FactorizedPredictor)
+                                            else PredictOnly(predictor))
+        self._derived_from: MPCSettings | None = None
+        self._derive()
         self._last_plan: dict[str, Plan] = {}
+
+    def _derive(self) -> None:
+        """Field A's mask, the flat indices of the grain size inside it in a (6, 21, 11) state
+        and the wait grid, from the current settings (again when ``settings`` is replaced, as
+        the MPC node's reconfiguration does)."""
+        if self._derived_from is self.settings:
+            return
+        self._mask = self.settings.spec.mask
+        grain = np.zeros(layout.STATE_SHAPE, dtype=bool)
+        grain[layout.GRAIN_SIZE][self._mask] = True
+        self._grain_outputs = np.flatnonzero(grain)
+        self._grid_waits = self.settings.grid
+        self._derived_from = self.settings
 
     # ------------------------------------------------------------------ public
     def plan(self, history: History) -> Plan:
         """Optimize the remaining waits; never raises (bad input -> a fallback plan)."""
         clock = time.perf_counter()
+        self._derive()
         try:
             contours, note = self._checked_contours(history)
             plan = self._optimize(history, contours)
@@ -211,6 +272,7 @@ class WaitTimeMPC:
 
     def evaluate(self, history: History, waits: Sequence[float]) -> Plan:
         """Predict the outcome of given remaining waits (no optimization)."""
+        self._derive()
         contours, _ = self._checked_contours(history)
         remaining = np.asarray(waits, dtype=np.float64)[None]
         finals, predicted = self._rollout(history, contours, remaining)
@@ -266,56 +328,77 @@ class WaitTimeMPC:
         rows[:, 0, 2] = history.transport_time_s
         return rows
 
+    def _level(self, history: History, j: int, contours_c: npt.NDArray[np.float32],
+               waits: FloatArray, parent: npt.NDArray[np.intp],
+               outputs: npt.NDArray[np.intp] | None
+               ) -> tuple[Any, npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """One stroke j of a rollout: P prefixes with their contours s0..s_{j-1} (P, j, 32),
+        M candidates with their waits wt_k..wt_j (M, j - k + 1), candidate i continuing prefix
+        ``parent[i]``. Returns the prefixes' encoding, the candidates' rows and their
+        predicted y_j (M, 6, 21, 11), or (M, n) of ``outputs``."""
+        pad = np.zeros((len(waits), N - j))
+        rows = decision_rows(j, self._rows(history, np.concatenate([waits, pad], axis=1)))
+        encoding = self._model.encode(decision_contours(j, contours_c))
+        return encoding, rows, np.asarray(self._model.decode(encoding, rows, parent, outputs))
+
     def _rollout(self, history: History, contours: list[npt.NDArray[np.float32]],
-                 remaining: FloatArray
+                 remaining: FloatArray, final_outputs: npt.NDArray[np.intp] | None = None
                  ) -> tuple[npt.NDArray[np.float32], list[npt.NDArray[np.floating]]]:
-        """Predict y_3 for M candidates (M, n_remaining); one batched call per stroke."""
+        """Predict y_3 for M candidates (M, n_remaining); one batched call per stroke.
+
+        Returns y_3 (M, 6, 21, 11), or with ``final_outputs`` only those outputs (M, n), and
+        the predicted contours s_k..s_2 that fed the later strokes (M, 32) each."""
         k = history.k
         m = len(remaining)
-        rows = self._rows(history, remaining)
-        known = np.broadcast_to(np.stack(contours), (m, k, layout.N_CONTOUR))
-        seq = np.zeros((m, N + 1, layout.N_CONTOUR), dtype=np.float32)
-        seq[:, :k] = known
+        seq = np.broadcast_to(np.stack(contours), (m, k, layout.N_CONTOUR))
+        each = np.arange(m)
         predicted: list[npt.NDArray[np.floating]] = []
-        state = np.empty(0, dtype=np.float32)
-        for j in range(k, N + 1):
-            c, r = decision_inputs(j, seq, rows)
-            state = np.asarray(self.predictor.predict(c, r))
-            contour = self.contour_from_state(state)
-            seq[:, j] = contour
+        for j in range(k, N):
+            _, _, states = self._level(history, j, seq, remaining[:, :j - k + 1], each, None)
+            contour = np.asarray(self.contour_from_state(states), dtype=np.float32)
             predicted.append(contour)
-        return state, predicted
+            seq = np.concatenate([seq, contour[:, None]], axis=1)
+        _, _, final = self._level(history, N, seq, remaining, each, final_outputs)
+        return final, predicted
 
     def _rollout_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
-                      ) -> tuple[npt.NDArray[np.float32], FloatArray,
+                      ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.float32],
                                  list[npt.NDArray[np.floating]]]:
         """All grid combinations, level by level: a prefix is predicted once for all of its
-        continuations. Returns y_3 (M, 6, 21, 11), the candidates (M, n), the contours."""
+        continuations, and its contours are encoded once for all of them.
+
+        Returns the candidates' waits (M, n), their violations (M,), the index of the best
+        (``_best``), its final state (6, 21, 11) and its predicted contours s_k..s_2."""
         k = history.k
-        grid = self.settings.grid
+        grid = self._grid_waits
         g = len(grid)
-        seq = np.stack(contours)[None].astype(np.float32)  # (1, k, 32)
+
+        def expand(waits: FloatArray) -> tuple[FloatArray, npt.NDArray[np.intp]]:
+            """Every prefix continued by every grid wait; the prefix of each candidate."""
+            parent = np.repeat(np.arange(len(waits)), g)
+            return np.concatenate([waits[parent], np.tile(grid, len(waits))[:, None]],
+                                  axis=1), parent
+
+        seq = np.stack(contours)[None].astype(np.float32)  # prefixes' contours (P, j, 32)
         waits = np.zeros((1, 0))
-        state = np.empty(0, dtype=np.float32)
-        predicted: list[npt.NDArray[np.floating]] = []
-        for j in range(k, N + 1):
-            # Expand every prefix by every grid wait for stroke j.
-            waits = np.concatenate([np.repeat(waits, g, axis=0),
-                                    np.tile(grid, len(waits))[:, None]], axis=1)
-            seq = np.repeat(seq, g, axis=0)
-            padded = np.zeros((len(waits), N + 1, layout.N_CONTOUR), dtype=np.float32)
-            padded[:, :j] = seq
-            rows = self._rows(history, np.concatenate(
-                [waits, np.zeros((len(waits), N - j))], axis=1))
-            c, r = decision_inputs(j, padded, rows)
-            state = np.asarray(self.predictor.predict(c, r))
-            contour = np.asarray(self.contour_from_state(state), dtype=np.float32)
-            seq = np.concatenate([seq, contour[:, None]], axis=1)
-            predicted.append(contour)
-        # Contours of earlier levels are per prefix; expand them to the full candidate list.
-        m = len(waits)
-        full = [np.repeat(p, m // len(p), axis=0) for p in predicted]
-        return state, waits, full
+        tree: list[npt.NDArray[np.floating]] = []  # per stroke j < N: each candidate's s_j
+        for j in range(k, N):
+            waits, parent = expand(waits)
+            _, _, states = self._level(history, j, seq, waits, parent, None)
+            contour = np.asarray(self.contour_from_state(states), dtype=np.float32)
+            seq = np.concatenate([seq[parent], contour[:, None]], axis=1)
+            tree.append(contour)
+        # The last stroke: only the grain size in field A, no contour.
+        waits, parent = expand(waits)
+        encoding, rows, grain = self._level(history, N, seq, waits, parent,
+                                            self._grain_outputs)
+        violations = np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
+        best = self._best(waits, violations)
+        # The chosen plan's final state in full (its prefix's encoding is reused).
+        final = np.asarray(self._model.decode(encoding, rows[best:best + 1],
+                                              parent[best:best + 1]))[0]
+        path = [level[best // (len(waits) // len(level))] for level in tree]
+        return waits, violations, best, final, path
 
     # ------------------------------------------------------------------ cost
     def _wait_cost(self, waits: FloatArray) -> float | FloatArray:
@@ -326,10 +409,21 @@ class WaitTimeMPC:
         grain = finals[:, layout.GRAIN_SIZE][:, self._mask]
         return np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
 
+    def _best(self, waits: FloatArray, violations: FloatArray) -> int:
+        """Index of the exact minimum of J; ties to shorter waits: lexicographic on
+        (cost, wt_k, wt_k+1, ...)."""
+        cost = violations + self._wait_cost(waits)
+        order = np.lexsort((*(waits[:, j] for j in range(waits.shape[1] - 1, -1, -1)),
+                            np.round(cost, 12)))
+        return int(order[0])
+
     def _make_plan(self, k: int, waits: FloatArray, final: npt.NDArray[np.float32],
                    contours: list[npt.NDArray[np.floating]], status: str,
-                   evaluations: int) -> Plan:
-        violations = float(self._violations(final[None])[0])
+                   evaluations: int, violations: float | None = None) -> Plan:
+        """``violations``: the count the optimizer ranked the plan by (default: counted on
+        ``final``; the two differ only if a node lies within float rounding of the limit)."""
+        if violations is None:
+            violations = float(self._violations(final[None])[0])
         wait_cost = float(self._wait_cost(waits))
         return Plan(stroke_index=k, wait_times_s=[float(w) for w in waits],
                     predicted_final=final, predicted_contours_c=contours,
@@ -345,30 +439,29 @@ class WaitTimeMPC:
         return self._annealing(history, contours)
 
     def _grid(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
-        finals, waits, predicted = self._rollout_tree(history, contours)
-        cost = self._violations(finals) + self._wait_cost(waits)
-        # Exact minimum; ties to shorter waits: lexicographic on (cost, wt_k, wt_k+1, ...).
-        order = np.lexsort((*(waits[:, j] for j in range(waits.shape[1] - 1, -1, -1)),
-                            np.round(cost, 12)))
-        best = int(order[0])
-        evaluations = sum(len(self.settings.grid) ** (j + 1) for j in range(waits.shape[1]))
-        return self._make_plan(history.k, waits[best], finals[best],
-                               [p[best] for p in predicted],
-                               f"optimal over {len(waits)} grid candidates", evaluations)
+        waits, violations, best, final, path = self._rollout_tree(history, contours)
+        evaluations = sum(len(self._grid_waits) ** (j + 1) for j in range(waits.shape[1]))
+        return self._make_plan(history.k, waits[best], final, path,
+                               f"optimal over {len(waits)} grid candidates", evaluations,
+                               float(violations[best]))
 
     def _annealing(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
         s = self.settings
         n = N - history.k + 1
-        cache: dict[tuple[float, ...], float] = {}
+        grid = self._grid_waits
+        cache: dict[tuple[float, ...], float] = {}  # grid point -> cost
+        violations: dict[tuple[float, ...], float] = {}
         calls = 0
 
         def objective(x: FloatArray) -> float:
             nonlocal calls
             calls += 1
-            key = tuple(s.snap(float(v)) for v in x)
+            key = tuple(float(grid[np.argmin(np.abs(grid - v))]) for v in x)  # s.snap
             if key not in cache:
-                finals, _ = self._rollout(history, contours, np.array([key]))
-                cache[key] = float(self._violations(finals)[0] + self._wait_cost(np.array(key)))
+                grain, _ = self._rollout(history, contours, np.array([key]),
+                                         self._grain_outputs)
+                violations[key] = float(np.count_nonzero(grain[0] > s.limit_um))
+                cache[key] = violations[key] + float(self._wait_cost(np.array(key)))
             return cache[key]
 
         result = dual_annealing(objective, bounds=[s.wait_bounds_s] * n, maxiter=s.maxiter,
@@ -378,7 +471,8 @@ class WaitTimeMPC:
         finals, predicted = self._rollout(history, contours, np.array([best]))
         return self._make_plan(history.k, np.array(best), finals[0], [p[0] for p in predicted],
                                f"dual annealing: {result.message} ({calls} calls, "
-                               f"{len(cache)} distinct grid points)", len(cache))
+                               f"{len(cache)} distinct grid points)", len(cache),
+                               violations[best])
 
 
 def grid_combinations(settings: MPCSettings, n: int) -> FloatArray:

@@ -197,13 +197,19 @@ class Normalization:
 
     __hash__ = None  # type: ignore[assignment]
 
+    def lo_and_scale(self, group: Literal["contour", "strategy", "output"]
+                     ) -> tuple[FloatArray, FloatArray]:
+        """float32 (lo, scale) of a group: normalized = (physical - lo) / scale; a range
+        narrower than 1e-6 (a constant channel) keeps scale 1."""
+        lo = getattr(self, group + "_lo")
+        span = getattr(self, group + "_hi") - lo
+        return lo, np.asarray(np.where(span > _MIN_SCALE, span, 1.0), dtype=np.float32)
+
     def _tensor(self, name: str) -> torch.Tensor:
         if name not in self._cache:
-            lo_name, _, kind = name.partition(":")
-            lo = getattr(self, lo_name + "_lo")
-            hi = getattr(self, lo_name + "_hi")
-            span = hi - lo
-            value = lo if kind == "lo" else np.where(span > _MIN_SCALE, span, 1.0)
+            group, _, kind = name.partition(":")
+            lo, scale = self.lo_and_scale(group)  # type: ignore[arg-type]
+            value = lo if kind == "lo" else scale
             with torch.inference_mode(False):  # a normal tensor, usable in training too
                 self._cache[name] = torch.tensor(np.asarray(value, dtype=np.float32))
         return self._cache[name]

@@ -1,18 +1,31 @@
 """The soft sensor at run time: physical contours + strategy rows -> the six fields.
 
 ``SoftSensor.predict`` is what the soft-sensor node and the MPC call. It validates its inputs
-(clear errors instead of silent garbage), runs under ``torch.inference_mode`` in eval mode
-(deterministic: the same inputs give the same bits on every call) and, by default, on one
-intra-op thread: the network is small, so batch-1 calls are fastest single-threaded and do not
-compete with the ROS executor. The thread count is set only for the duration of the call and
-restored afterwards, so a caller that chose its own ``torch.set_num_threads`` is not disturbed
-(``num_threads=None`` leaves it alone entirely). Changing the count is process-global in torch:
-other threads running torch code during a call see it too.
+(clear errors instead of silent garbage), normalizes them, runs the network and returns physical
+units. Inference runs on ``frozen.FrozenNetwork``, a float32 numpy copy of the checkpoint's torch
+network made at load (the same computation without torch's per-operator overhead: a batch-1
+call takes about a third of torch's time; results equal torch's up to float rounding). It is
+deterministic (the same inputs and thread count give the same bits on every call) and, by
+default, runs on one BLAS thread: the network is small, so batch-1 calls gain little from more
+threads and should not compete with the ROS executor. The thread count is set only for the
+duration of the call and restored afterwards, so a caller that chose its own setting is not
+disturbed (``num_threads=None`` leaves it alone entirely); the switch is process-global while it
+lasts, and is skipped when the count already matches.
+
+``SoftSensor.encode`` + ``SoftSensor.decode`` are the same prediction split in two, for many
+samples that share a few contour windows (the MPC's rollouts: every continuation of a prefix
+has the prefix's contours), optionally for some outputs only (the grain size in field A): the
+contour branch runs once per distinct window and unused outputs are not computed.
+
+The checks are done on the whole batch in a few vectorized operations; only when they fail is
+the first offending sample located for the message.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +36,7 @@ import torch
 from deepforge_ros import layout
 from deepforge_ros.model.checkpoint import Checkpoint, load_checkpoint
 from deepforge_ros.model.data import window
+from deepforge_ros.model.frozen import BlasThreads, FrozenNetwork, OutputSubset
 from deepforge_ros.model.network import N_CONTOURS, N_STRATEGY_COLS, N_STRATEGY_ROWS
 
 DEFAULT_CHECKPOINT_NAME = "deepforge_default.pt"
@@ -73,59 +87,176 @@ def _as_array(value: ArrayLike, name: str) -> npt.NDArray[np.float32]:
     return array
 
 
+def _batch(array: npt.NDArray[np.float32], original: ArrayLike, name: str,
+           shape: tuple[int, int], need_one: bool) -> npt.NDArray[np.float32]:
+    """(n, m) -> (1, n, m); (B, n, m) kept; anything else is a ValueError."""
+    if array.ndim == 2:
+        array = array[None]
+    if array.ndim != 3 or array.shape[1:] != shape or (need_one and len(array) == 0):
+        raise ValueError(f"{name} must have shape (B, {shape[0]}, {shape[1]})"
+                         f"{' with B >= 1' if need_one else ''}, got "
+                         f"{tuple(np.shape(original))}")
+    return array
+
+
+def _locate(mask: npt.NDArray[np.bool_]) -> tuple[int, ...]:
+    return tuple(int(i) for i in np.argwhere(mask)[0])
+
+
+def check_contours(contours: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+    """(B, 3, 32) C: each contour absent (all 0) or every value within the plausible surface
+    temperatures (which excludes NaN and inf), and the latest one present. Returns (B, 3)
+    present; raises ValueError naming the first problem."""
+    # NaN counts as present, and then fails the range check.
+    present = np.asarray(contours.any(axis=2))
+    plausible = (contours >= CONTOUR_MIN_C) & (contours <= CONTOUR_MAX_C)
+    if (plausible.all(axis=2) | ~present).all() and present[:, -1].all():
+        return present
+    if not np.isfinite(contours).all():
+        b, j = _locate(~np.isfinite(contours))[:2]
+        raise ValueError(f"contours_c[{b}, {j}] holds NaN or inf")
+    bad = present[:, :, None] & ~plausible
+    if bad.any():
+        b, j, p = _locate(bad)
+        raise ValueError(f"contours_c[{b}, {j}, {p}] = {contours[b, j, p]:.1f} C is outside "
+                         f"[{CONTOUR_MIN_C:g}, {CONTOUR_MAX_C:g}] C (an absent contour is all 0)")
+    b = int(np.flatnonzero(~present[:, -1])[0])
+    raise ValueError(f"contours_c[{b}, 2] (s_(k-1), the latest contour) is absent")
+
+
+_SCALAR_ROWS = 4  # up to this batch size the row rule runs on Python floats (12 us -> 2 us)
+
+
+def _row_flags_scalar(rows: npt.NDArray[np.float32]
+                      ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]] | None:
+    """``check_rows``'s rule on Python floats, for small batches where numpy's per-call
+    overhead dominates: (present, stroke 1) flags, or None when any sample breaks the rule
+    (``check_rows`` then names the problem)."""
+    present: list[bool] = []
+    first: list[bool] = []
+    for sample in rows.tolist():
+        seen = False
+        for upsetting, wait, transport in sample:
+            if upsetting == 0.0 and wait == 0.0 and transport == 0.0:  # absent
+                if seen:
+                    return None
+                present.append(False)
+                first.append(False)
+                continue
+            # NaN fails every comparison; inf fails "< inf".
+            if not (0.0 < upsetting < math.inf and 0.0 <= wait < math.inf
+                    and 0.0 <= transport < math.inf) or (transport != 0.0 and seen):
+                return None
+            present.append(True)
+            first.append(not seen)
+            seen = True
+        if not present[-1]:
+            return None
+    shape = (len(rows), N_STRATEGY_ROWS)
+    return (np.array(present, dtype=bool).reshape(shape),
+            np.array(first, dtype=bool).reshape(shape))
+
+
+def check_rows(rows: npt.NDArray[np.float32]
+               ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """(B, 3, 3) strategy rows: absent (all-zero) rows first, the last row present, finite
+    values, upsetting time > 0 and wait / transport >= 0 in present rows, a transport time only
+    in stroke 1's row (the first present one). Returns (B, 3) present and (B, 3) stroke 1;
+    raises ValueError naming the first problem."""
+    if len(rows) <= _SCALAR_ROWS:
+        flags = _row_flags_scalar(rows)
+        if flags is not None:
+            return flags
+    # NaN counts as present, and then fails the value checks.
+    present = np.asarray(rows.any(axis=2))
+    first = present.copy()
+    first[:, 1:] &= ~present[:, :-1]
+    ordered = bool((present[:, :-1] <= present[:, 1:]).all() and present[:, -1].all())
+    if rows.size == 0:
+        return present, first
+    # min() and max() are NaN when a value is; then the comparisons fail.
+    if (ordered and rows.min() >= 0.0 and rows.max() < np.inf
+            and ((rows[:, :, 0] > 0.0) == present).all()
+            and ((rows[:, :, 2] == 0.0) | first).all()):
+        return present, first
+    if not np.isfinite(rows).all():
+        b, j = _locate(~np.isfinite(rows))[:2]
+        raise ValueError(f"strategy_rows[{b}, {j}] holds NaN or inf")
+    if not ordered:
+        b = int(np.flatnonzero((present[:, :-1] & ~present[:, 1:]).any(1) | ~present[:, -1])[0])
+        raise ValueError(f"strategy_rows[{b}]: absent (all-zero) rows must come first and the "
+                         "row of stroke k (the last) must be present")
+    negative = present & ((rows[:, :, 0] <= 0) | (rows < 0).any(axis=2))
+    if negative.any():
+        b, j = _locate(negative)
+        raise ValueError(f"strategy_rows[{b}, {j}] = {rows[b, j].tolist()}: upsetting time "
+                         "must be > 0 and wait / transport times >= 0")
+    b, j = _locate((rows[:, :, 2] != 0) & ~first)
+    raise ValueError(f"strategy_rows[{b}, {j}]: transport time given for a stroke other "
+                     "than stroke 1 (the first present row)")
+
+
+def check_pairing(contour_present: npt.NDArray[np.bool_], row_present: npt.NDArray[np.bool_]
+                  ) -> None:
+    """A contour may only be given where its window position's stroke row is present."""
+    orphan = contour_present & ~row_present
+    if orphan.any():
+        b = _locate(orphan)[0]
+        raise ValueError(f"sample {b}: a contour is given for a window position whose stroke "
+                         "row is absent (before stroke 1)")
+
+
+def _batched(contours_c: ArrayLike, strategy_rows: ArrayLike
+             ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    contours = _batch(_as_array(contours_c, "contours_c"), contours_c, "contours_c",
+                      (N_CONTOURS, layout.N_CONTOUR), need_one=True)
+    rows = _batch(_as_array(strategy_rows, "strategy_rows"), strategy_rows, "strategy_rows",
+                  (N_STRATEGY_ROWS, N_STRATEGY_COLS), need_one=False)
+    return contours, rows
+
+
 def validate_inputs(contours_c: ArrayLike, strategy_rows: ArrayLike
                     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """Check and batch the inputs: (B, 3, 32) C and (B, 3, 3) s (a single (3, 32) / (3, 3)
     sample becomes B = 1). Raises ValueError naming the first problem."""
-    contours = _as_array(contours_c, "contours_c")
-    rows = _as_array(strategy_rows, "strategy_rows")
-    if contours.ndim == 2:
-        contours = contours[None]
-    if rows.ndim == 2:
-        rows = rows[None]
-    want_c, want_r = (N_CONTOURS, layout.N_CONTOUR), (N_STRATEGY_ROWS, N_STRATEGY_COLS)
-    if contours.ndim != 3 or contours.shape[1:] != want_c or len(contours) == 0:
-        raise ValueError(f"contours_c must have shape (B, {want_c[0]}, {want_c[1]}) with B >= 1,"
-                         f" got {tuple(np.shape(contours_c))}")
-    if rows.ndim != 3 or rows.shape[1:] != want_r:
-        raise ValueError(f"strategy_rows must have shape (B, {want_r[0]}, {want_r[1]}), got "
-                         f"{tuple(np.shape(strategy_rows))}")
+    contours, rows = _batched(contours_c, strategy_rows)
     if len(rows) != len(contours):
         raise ValueError(f"batch sizes differ: {len(contours)} contours, {len(rows)} strategies")
-    for name, array in (("contours_c", contours), ("strategy_rows", rows)):
-        if not np.isfinite(array).all():
-            b, j = np.argwhere(~np.isfinite(array))[0][:2]
-            raise ValueError(f"{name}[{b}, {j}] holds NaN or inf")
-    absent = (contours == 0).all(axis=2)
-    bad = ~absent[:, :, None] & ((contours < CONTOUR_MIN_C) | (contours > CONTOUR_MAX_C))
-    if bad.any():
-        b, j, p = np.argwhere(bad)[0]
-        raise ValueError(f"contours_c[{b}, {j}, {p}] = {contours[b, j, p]:.1f} C is outside "
-                         f"[{CONTOUR_MIN_C:g}, {CONTOUR_MAX_C:g}] C (an absent contour is all 0)")
-    if absent[:, -1].any():
-        b = int(np.flatnonzero(absent[:, -1])[0])
-        raise ValueError(f"contours_c[{b}, 2] (s_(k-1), the latest contour) is absent")
-    row_absent = (rows == 0).all(axis=2)
-    if (row_absent[:, 1:] & ~row_absent[:, :-1]).any() or row_absent[:, -1].any():
-        b = int(np.flatnonzero((row_absent[:, 1:] & ~row_absent[:, :-1]).any(1)
-                               | row_absent[:, -1])[0])
-        raise ValueError(f"strategy_rows[{b}]: absent (all-zero) rows must come first and the "
-                         "row of stroke k (the last) must be present")
-    if (~absent & row_absent).any():
-        b = int(np.flatnonzero((~absent & row_absent).any(1))[0])
-        raise ValueError(f"sample {b}: a contour is given for a window position whose stroke "
-                         "row is absent (before stroke 1)")
-    present = ~row_absent
-    if (present & ((rows[:, :, 0] <= 0) | (rows < 0).any(axis=2))).any():
-        b, j = np.argwhere(present & ((rows[:, :, 0] <= 0) | (rows < 0).any(axis=2)))[0]
-        raise ValueError(f"strategy_rows[{b}, {j}] = {rows[b, j].tolist()}: upsetting time "
-                         "must be > 0 and wait / transport times >= 0")
-    first = present & ~np.concatenate((np.zeros_like(present[:, :1]), present[:, :-1]), 1)
-    if ((rows[:, :, 2] != 0) & ~first).any():
-        b, j = np.argwhere((rows[:, :, 2] != 0) & ~first)[0]
-        raise ValueError(f"strategy_rows[{b}, {j}]: transport time given for a stroke other "
-                         "than stroke 1 (the first present row)")
+    check_pairing(check_contours(contours), check_rows(rows)[0])
     return contours, rows
+
+
+def decision_contours(k: int, contours_c: Sequence[ArrayLike | None] | ArrayLike
+                      ) -> npt.NDArray[np.float32]:
+    """The (..., 3, 32) contour window for predicting y_k from contours s0, s1, ... (at least k,
+    (..., n, 32); a list may hold None for a lost frame, encoded as an absent, all-zero
+    contour)."""
+    index = window(k)
+    if isinstance(contours_c, Sequence) and not isinstance(contours_c, np.ndarray):
+        contours_c = np.stack([np.zeros(layout.N_CONTOUR, dtype=np.float32) if c is None
+                               else _as_array(c, "contours_c") for c in contours_c])
+    contours = _as_array(contours_c, "contours_c")
+    if contours.ndim < 2 or contours.shape[-2] < k or contours.shape[-1] != layout.N_CONTOUR:
+        raise ValueError(f"need at least {k} contours of {layout.N_CONTOUR} points, got shape "
+                         f"{contours.shape}")
+    present = index >= 0
+    safe = np.where(present, index, 0)
+    return np.where(present[:, None], contours[..., safe, :], 0.0).astype(np.float32)
+
+
+def decision_rows(k: int, strategy_rows: ArrayLike) -> npt.NDArray[np.float32]:
+    """The (..., 3, 3) strategy rows of strokes k-2..k from the rows of strokes 1, 2, ... (at
+    least k, (..., m, 3), as ``Strategy.rows()`` builds them): absent strokes 0, transport only
+    in stroke 1's row."""
+    index = window(k)
+    rows = _as_array(strategy_rows, "strategy_rows")
+    if rows.ndim < 2 or rows.shape[-2] < k or rows.shape[-1] != N_STRATEGY_COLS:
+        raise ValueError(f"need at least {k} strategy rows of 3 values, got shape {rows.shape}")
+    present = index >= 0
+    safe = np.where(present, index, 0)
+    out = np.where(present[:, None], rows[..., safe, :], 0.0).astype(np.float32)
+    out[..., :, 2] = np.where(index == 0, out[..., :, 2], 0.0)  # transport: stroke 1 only
+    return out
 
 
 def decision_inputs(k: int, contours_c: Sequence[ArrayLike | None] | ArrayLike,
@@ -143,27 +274,31 @@ def decision_inputs(k: int, contours_c: Sequence[ArrayLike | None] | ArrayLike,
     Returns:
         (..., 3, 32) contours and (..., 3, 3) rows for ``SoftSensor.predict``.
     """
-    index = window(k)
-    if isinstance(contours_c, Sequence) and not isinstance(contours_c, np.ndarray):
-        contours_c = np.stack([np.zeros(layout.N_CONTOUR, dtype=np.float32) if c is None
-                               else _as_array(c, "contours_c") for c in contours_c])
-    contours = _as_array(contours_c, "contours_c")
-    rows = _as_array(strategy_rows, "strategy_rows")
-    if contours.ndim < 2 or contours.shape[-2] < k or contours.shape[-1] != layout.N_CONTOUR:
-        raise ValueError(f"need at least {k} contours of {layout.N_CONTOUR} points, got shape "
-                         f"{contours.shape}")
-    if rows.ndim < 2 or rows.shape[-2] < k or rows.shape[-1] != N_STRATEGY_COLS:
-        raise ValueError(f"need at least {k} strategy rows of 3 values, got shape {rows.shape}")
-    present = index >= 0
-    safe = np.where(present, index, 0)
-    out_c = np.where(present[:, None], contours[..., safe, :], 0.0).astype(np.float32)
-    out_r = np.where(present[:, None], rows[..., safe, :], 0.0).astype(np.float32)
-    out_r[..., :, 2] = np.where(index == 0, out_r[..., :, 2], 0.0)  # transport: stroke 1 only
-    return out_c, out_r
+    return decision_contours(k, contours_c), decision_rows(k, strategy_rows)
+
+
+@dataclass(frozen=True, eq=False)
+class ContourEncoding:
+    """P checked contour windows through the network's contour branch (``SoftSensor.encode``).
+
+    Attributes:
+        present: (P, 3) which contours of each window are present.
+        pre_activation: (P, H1) read-only: the contours' share of the first linear layer's
+            pre-activation (bias included).
+    """
+
+    present: npt.NDArray[np.bool_]
+    pre_activation: npt.NDArray[np.float32]
+
+    def __len__(self) -> int:
+        return len(self.pre_activation)
 
 
 class SoftSensor:
-    """A loaded soft sensor (network + normalization)."""
+    """A loaded soft sensor (network + normalization).
+
+    ``network`` is the checkpoint's torch module (training, evaluation); predictions use the
+    float32 numpy copy made here (``frozen``), so later edits of ``network`` are not seen."""
 
     def __init__(self, checkpoint: Checkpoint, num_threads: int | None = 1) -> None:
         self.checkpoint = checkpoint
@@ -172,6 +307,16 @@ class SoftSensor:
         self.num_threads = num_threads
         for parameter in self.network.parameters():
             parameter.requires_grad_(False)
+        self.frozen = FrozenNetwork(self.network)
+        self._threads = BlasThreads()
+        norm = self.normalization
+        self._contour_lo, self._contour_scale = norm.lo_and_scale("contour")
+        self._strategy_lo, self._strategy_scale = norm.lo_and_scale("strategy")
+        # Per flat output (channel-major like the (6, 21, 11) state).
+        lo, scale = norm.lo_and_scale("output")
+        cells = layout.N_ROWS * layout.N_COLS
+        self._output_lo, self._output_scale = np.repeat(lo, cells), np.repeat(scale, cells)
+        self._subsets: dict[bytes, OutputSubset] = {}
 
     @classmethod
     def load(cls, path: Path | str | None = None, num_threads: int | None = 1) -> SoftSensor:
@@ -193,20 +338,115 @@ class SoftSensor:
                 ) -> npt.NDArray[np.float32]:
         """(B, 3, 32) contours (C; an absent one all 0) and (B, 3, 3) strategy rows (s; absent
         rows all 0) -> (B, 6, 21, 11) fields in physical units (layout.CHANNELS)."""
-        contours, rows = validate_inputs(contours_c, strategy_rows)
-        previous = torch.get_num_threads()
-        change = self.num_threads is not None and self.num_threads != previous
-        if change:
-            torch.set_num_threads(int(self.num_threads))  # type: ignore[arg-type]
+        contours, rows = _batched(contours_c, strategy_rows)
+        if len(rows) != len(contours):
+            raise ValueError(f"batch sizes differ: {len(contours)} contours, {len(rows)} "
+                             "strategies")
+        contour_present = check_contours(contours)
+        row_present, stroke_one = check_rows(rows)
+        check_pairing(contour_present, row_present)
+        changed = self._threads.set(self.num_threads)
         try:
-            with torch.inference_mode():
-                c = torch.from_numpy(contours)
-                r = torch.from_numpy(rows)
-                norm = self.normalization
-                present = (c != 0).any(dim=2)
-                out = norm.physical_outputs(self.network(norm.contours(c, present),
-                                                         norm.strategy(r, (r != 0).any(dim=2))))
-                return out.numpy()
+            pre = self.frozen.encode(self._normalized_contours(contours, contour_present))
+            pre += self.frozen.strategy_part(self._normalized_rows(rows, row_present,
+                                                                   stroke_one))
+            out = self.frozen.decode(pre)
         finally:
-            if change:
-                torch.set_num_threads(previous)
+            self._threads.restore(changed)
+        return self._physical(out, None).reshape(-1, *layout.STATE_SHAPE)
+
+    def encode(self, contours_c: ArrayLike) -> ContourEncoding:
+        """Checked (P, 3, 32) contour windows (C) through the contour branch of the network,
+        for ``decode``: the part of a prediction that depends on the contours only."""
+        contours = _batch(_as_array(contours_c, "contours_c"), contours_c, "contours_c",
+                          (N_CONTOURS, layout.N_CONTOUR), need_one=True)
+        present = check_contours(contours)
+        changed = self._threads.set(self.num_threads)
+        try:
+            pre = self.frozen.encode(self._normalized_contours(contours, present))
+        finally:
+            self._threads.restore(changed)
+        pre.flags.writeable = False
+        return ContourEncoding(present, pre)
+
+    def decode(self, encoding: ContourEncoding, strategy_rows: ArrayLike,
+               contour_index: npt.ArrayLike, outputs: npt.ArrayLike | None = None
+               ) -> npt.NDArray[np.float32]:
+        """Predict M samples from encoded contour windows: sample i has the contours encoded at
+        ``contour_index[i]`` and the strategy rows ``strategy_rows[i]``.
+
+        ``decode(encode(c), r, index)`` equals ``predict(c[index], r)`` up to float rounding,
+        but each distinct window goes through the conv + GRU once (the MPC's rollouts: all
+        continuations of a prefix share its contours), and with ``outputs`` only those outputs
+        are computed (the output layer's other columns are skipped).
+
+        Args:
+            encoding: from ``encode`` (P windows).
+            strategy_rows: (M, 3, 3) strategy rows in s, checked as in ``predict``.
+            contour_index: (M,) integers in 0..P-1.
+            outputs: flat indices into the (6, 21, 11) state (``np.ravel_multi_index``), or None
+                for all of them.
+
+        Returns:
+            (M, 6, 21, 11) states, or (M, len(outputs)) physical values of those outputs.
+        """
+        rows = _batch(_as_array(strategy_rows, "strategy_rows"), strategy_rows, "strategy_rows",
+                      (N_STRATEGY_ROWS, N_STRATEGY_COLS), need_one=False)
+        index = np.asarray(contour_index)
+        p = len(encoding)
+        if (index.shape != (len(rows),) or not np.issubdtype(index.dtype, np.integer)
+                or (len(index) and (index.min() < 0 or index.max() >= p))):
+            raise ValueError(f"contour_index must be {len(rows)} integers in 0..{p - 1}, got "
+                             f"shape {index.shape} {index.dtype}")
+        row_present, stroke_one = check_rows(rows)
+        check_pairing(encoding.present[index], row_present)
+        subset = None if outputs is None else self._subset(outputs)
+        changed = self._threads.set(self.num_threads)
+        try:
+            pre = encoding.pre_activation[index]  # a copy: decode works in place
+            pre += self.frozen.strategy_part(self._normalized_rows(rows, row_present,
+                                                                   stroke_one))
+            out = self.frozen.decode(pre, subset)
+        finally:
+            self._threads.restore(changed)
+        out = self._physical(out, subset)
+        return out.reshape(-1, *layout.STATE_SHAPE) if subset is None else out
+
+    # ------------------------------------------------------------------ helpers
+    def _normalized_contours(self, contours: npt.NDArray[np.float32],
+                             present: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
+        """(B, 3, 32) C -> normalized; absent contours are 0 (``Normalization.contours``)."""
+        x = (contours - self._contour_lo) / self._contour_scale
+        x *= present[:, :, None]
+        return x
+
+    def _normalized_rows(self, rows: npt.NDArray[np.float32], present: npt.NDArray[np.bool_],
+                         stroke_one: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
+        """(M, 3, 3) s -> normalized (M, 9); absent rows 0, transport only in stroke 1's row
+        (``Normalization.strategy``)."""
+        s = (rows - self._strategy_lo) / self._strategy_scale
+        s[:, :, :2] *= present[:, :, None]
+        s[:, :, 2] *= stroke_one
+        return s.reshape(len(s), -1)
+
+    def _physical(self, out: npt.NDArray[np.float32], subset: OutputSubset | None
+                  ) -> npt.NDArray[np.float32]:
+        """Normalized flat outputs -> physical units, in place."""
+        if subset is None:
+            out *= self._output_scale
+            out += self._output_lo
+        else:
+            out *= self._output_scale[subset.indices]
+            out += self._output_lo[subset.indices]
+        return out
+
+    def _subset(self, outputs: npt.ArrayLike) -> OutputSubset:
+        """The output-layer columns of ``outputs``, cached per selection (the MPC reuses one)."""
+        index = np.asarray(outputs, dtype=np.intp).reshape(-1)
+        key = index.tobytes()
+        subset = self._subsets.get(key)
+        if subset is None:
+            if len(self._subsets) >= 16:
+                self._subsets.clear()
+            subset = self._subsets[key] = self.frozen.output_subset(index)
+        return subset

@@ -1,0 +1,226 @@
+"""The trained network for inference only: its weights as contiguous float32 numpy arrays.
+
+``FrozenNetwork`` computes what ``DeepForgeNet.forward`` computes (the same layers and GRU
+equations, float32 throughout) without torch's per-operator dispatch, which dominates a batch-1
+call of a network this small: torch's GRU runs 32 steps of about ten tiny operators each, ~9 us
+a step. Here the GRU's input projections for all 32 steps are one matrix product and each step
+is one small matrix product plus seven numpy ufuncs writing into preallocated buffers (~4 us);
+the matrix products go to the BLAS that numpy ships (OpenBLAS), which on this project's CPU
+(AMD EPYC) is 1.2-1.8x faster than the MKL inside the torch wheel for these shapes, with the
+weights stored (in, out) so that products with a few rows need no repacking. Results equal
+torch's up to float rounding (~1e-6 of the normalized range; tests/test_model.py). Measured in
+benchmarks/bench_soft_sensor.py.
+
+The network is split where its algebra allows (the MPC's grid search: many candidates share
+their contours and only one output channel is wanted)::
+
+    forward(c, s) = decode(encode(c) + strategy_part(s))
+
+- ``encode``: conv + GRU + the contour columns of the first linear layer (with its bias), the
+  part that depends on the contours only, computed once per distinct contour window;
+- ``strategy_part``: the 9 strategy columns of the first linear layer, per sample;
+- ``decode``: ReLU, the hidden layers and the output layer, optionally restricted to some
+  outputs (``OutputSubset``: those columns of its weight only, so the others cost nothing).
+
+Weights are copied at construction: later changes to the torch module are not seen. Threads:
+numpy's BLAS picks its own thread count; ``BlasThreads`` sets it for the duration of a call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy.special import expit
+from threadpoolctl import ThreadpoolController
+from torch import nn
+
+from deepforge_ros import layout
+from deepforge_ros.model.network import N_CONTOURS, N_STRATEGY_COLS, N_STRATEGY_ROWS, DeepForgeNet
+
+Float32Array = npt.NDArray[np.float32]
+IndexArray = npt.NDArray[np.intp]
+N_STRATEGY = N_STRATEGY_ROWS * N_STRATEGY_COLS
+
+
+def _f32(value: Any) -> Float32Array:
+    """A torch tensor as a C-contiguous float32 numpy copy."""
+    return np.array(value.detach().cpu().numpy(), dtype=np.float32, order="C")
+
+
+@dataclass(frozen=True, eq=False)
+class OutputSubset:
+    """Some outputs of the network: flat indices into the (6, 21, 11) state and the columns of
+    the output layer that compute them (weight (in, n), bias (n,))."""
+
+    indices: IndexArray
+    weight: Float32Array
+    bias: Float32Array
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+class FrozenNetwork:
+    """Inference-only float32 copy of a ``DeepForgeNet``: normalized inputs -> normalized
+    outputs (B, 1386), the flat (6, 21, 11) state."""
+
+    def __init__(self, network: DeepForgeNet) -> None:
+        config = network.config
+        self.config = config
+        self.n_points = layout.N_CONTOUR
+        self.hidden = config.gru_hidden
+        self.kernel_size = config.kernel_size
+        # Conv1d weight (out, in, k) as one im2col matrix (k * in, out): row k * in + c.
+        self._conv = [(np.ascontiguousarray(_f32(m.weight).transpose(2, 1, 0).reshape(
+            -1, m.out_channels)), _f32(m.bias)) for m in network.conv if isinstance(m, nn.Conv1d)]
+        h = self.hidden
+        gru = network.gru
+        self._w_ih = np.ascontiguousarray(_f32(gru.weight_ih_l0).T)  # (C, 3h), gates r, z, n
+        self._b_ih = _f32(gru.bias_ih_l0)
+        # One product per step gives [r, z pre-activations, W_hn h + b_hn] from the step's
+        # state row [h, 1, input part of r and z]: hidden weight, hidden bias, identity.
+        step = np.zeros((3 * h + 1, 3 * h), dtype=np.float32)
+        step[:h] = _f32(gru.weight_hh_l0).T
+        step[h] = _f32(gru.bias_hh_l0)
+        step[h + 1:, :2 * h] = np.eye(2 * h, dtype=np.float32)
+        self._w_step = step
+        linears = [m for m in network.head if isinstance(m, nn.Linear)]
+        first = _f32(linears[0].weight)
+        n_sequence = self.n_points * h
+        self._w1_contour = np.ascontiguousarray(first[:, :n_sequence].T)  # (512, H1)
+        self._w1_strategy = np.ascontiguousarray(first[:, n_sequence:].T)  # (9, H1)
+        self._b1 = _f32(linears[0].bias)
+        # Later layers as (in, out) weights: y = x @ w + b.
+        self._layers = [(np.ascontiguousarray(_f32(m.weight).T), _f32(m.bias))
+                        for m in linears[1:]]
+        self.n_outputs = linears[-1].out_features
+
+    def output_subset(self, indices: npt.ArrayLike) -> OutputSubset:
+        """The output-layer columns of some flat output indices (for ``decode``)."""
+        index = np.asarray(indices, dtype=np.intp).reshape(-1)
+        if len(index) == 0 or index.min() < 0 or index.max() >= self.n_outputs:
+            raise ValueError(f"output indices must be a non-empty selection of 0..."
+                             f"{self.n_outputs - 1}")
+        if not self._layers:
+            raise ValueError("a network without hidden layers has no output layer to slice")
+        weight, bias = self._layers[-1]
+        return OutputSubset(index, np.ascontiguousarray(weight[:, index]),
+                            np.ascontiguousarray(bias[index]))
+
+    # ------------------------------------------------------------------ parts
+    def encode(self, contours: Float32Array) -> Float32Array:
+        """(P, 3, 32) normalized contours -> (P, H1): the contour part of the first linear
+        layer's pre-activation, its bias included."""
+        p, n, pad = len(contours), self.n_points, self.kernel_size // 2
+        x = np.asarray(contours, dtype=np.float32).transpose(0, 2, 1)  # (P, 32, channels)
+        for weight, bias in self._conv:
+            channels = x.shape[2]
+            padded = np.zeros((p, n + 2 * pad, channels), dtype=np.float32)
+            padded[:, pad:pad + n] = x
+            # im2col: row (b, i) holds padded[b, i + k, c] at column k * channels + c.
+            s0, s1, s2 = padded.strides
+            windows = np.lib.stride_tricks.as_strided(
+                padded, (p, n, self.kernel_size, channels), (s0, s1, s1, s2), writeable=False)
+            x = windows.reshape(p * n, self.kernel_size * channels) @ weight
+            x += bias
+            np.maximum(x, 0.0, out=x)
+            x = x.reshape(p, n, -1)
+        sequence = self._gru(x)  # (P, 32 * hidden), point-major like torch's flatten
+        if self.config.relu_after_gru:
+            np.maximum(sequence, 0.0, out=sequence)
+        out = sequence @ self._w1_contour
+        out += self._b1
+        return out
+
+    def _gru(self, x: Float32Array) -> Float32Array:
+        """torch.nn.GRU (one layer, batch_first, h_0 = 0) over (P, 32, C) -> (P, 32 * hidden).
+
+        torch's equations: r, z = sigmoid(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z}),
+        n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), h' = n + z * (h - n)."""
+        p, n, h = len(x), self.n_points, self.hidden
+        gates_in = (x.reshape(p * n, -1) @ self._w_ih).reshape(p, n, 3 * h)
+        gates_in += self._b_ih
+        gates_in = gates_in.transpose(1, 0, 2)  # time-major (32, P, 3h)
+        # state[t] = [h_t, 1, input part of r and z at step t], h_0 = 0.
+        state = np.zeros((n + 1, p, 3 * h + 1), dtype=np.float32)
+        state[:, :, h] = 1.0
+        state[:n, :, h + 1:] = gates_in[:, :, :2 * h]
+        input_n = np.ascontiguousarray(gates_in[:, :, 2 * h:])
+        gates = np.empty((p, 3 * h), dtype=np.float32)
+        rz, hidden_n = gates[:, :2 * h], gates[:, 2 * h:]
+        reset, update = gates[:, :h], gates[:, h:2 * h]
+        new = np.empty((p, h), dtype=np.float32)
+        step = np.empty((p, h), dtype=np.float32)
+        hs = state[:, :, :h]
+        w_step = self._w_step
+        dot, add, multiply, subtract, tanh = np.dot, np.add, np.multiply, np.subtract, np.tanh
+        # Python's per-call overhead is most of a step at batch 1: no indexing in the loop.
+        for row, h_prev, h_next, input_t in zip(state[:-1], hs[:-1], hs[1:], input_n,
+                                                strict=True):
+            dot(row, w_step, out=gates)
+            expit(rz, out=rz)
+            multiply(reset, hidden_n, out=new)
+            add(new, input_t, out=new)
+            tanh(new, out=new)
+            subtract(h_prev, new, out=step)
+            multiply(step, update, out=step)
+            add(new, step, out=h_next)
+        return np.ascontiguousarray(hs[1:].transpose(1, 0, 2)).reshape(p, n * h)
+
+    def strategy_part(self, strategy: Float32Array) -> Float32Array:
+        """(M, 9) normalized strategy -> (M, H1): its share of the first layer's pre-activation."""
+        return np.asarray(strategy, dtype=np.float32).reshape(-1, N_STRATEGY) @ self._w1_strategy
+
+    def decode(self, pre_activation: Float32Array, outputs: OutputSubset | None = None
+               ) -> Float32Array:
+        """(M, H1) first-layer pre-activation -> (M, 1386) normalized outputs, or (M, n) for
+        an ``OutputSubset``. ``pre_activation`` is overwritten (ReLU in place)."""
+        x = np.maximum(pre_activation, 0.0, out=pre_activation)
+        last = len(self._layers) - 1
+        for i, (weight, bias) in enumerate(self._layers):
+            if i == last and outputs is not None:
+                weight, bias = outputs.weight, outputs.bias
+            x = x @ weight
+            x += bias
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+        return x
+
+    def forward(self, contours: Float32Array, strategy: Float32Array) -> Float32Array:
+        """(B, 3, 32) normalized contours, (B, 9) normalized strategy -> (B, 1386)."""
+        if contours.shape[1:] != (N_CONTOURS, layout.N_CONTOUR) or len(strategy) != len(
+                contours):
+            raise ValueError(f"inputs must be (B, 3, 32) and (B, 9), got {contours.shape} "
+                             f"and {strategy.shape}")
+        pre = self.encode(contours)
+        pre += self.strategy_part(strategy)
+        return self.decode(pre)
+
+
+class BlasThreads:
+    """Sets the thread count of numpy's BLAS for the duration of a call, then restores it.
+
+    The BLAS libraries are found once (threadpoolctl scans the loaded libraries: milliseconds);
+    ``set`` then reads each one's count (a C call, under a microsecond) and switches only those
+    that differ; ``restore`` undoes it. Like ``torch.set_num_threads`` the setting is
+    process-global while it lasts: other threads calling the BLAS meanwhile see it too."""
+
+    def __init__(self) -> None:
+        self._controllers = ThreadpoolController().select(user_api="blas").lib_controllers
+
+    def set(self, threads: int | None) -> list[tuple[Any, int]]:
+        """Set ``threads`` (None: leave alone); returns what ``restore`` needs."""
+        if threads is None:
+            return []
+        changed = [(c, n) for c in self._controllers if (n := c.get_num_threads()) != threads]
+        for controller, _ in changed:
+            controller.set_num_threads(threads)
+        return changed
+
+    @staticmethod
+    def restore(changed: list[tuple[Any, int]]) -> None:
+        for controller, previous in changed:
+            controller.set_num_threads(previous)
