@@ -199,7 +199,7 @@ def test_extra_topics_parameter() -> None:
 
 def test_receive_qos_matches_every_contract_publisher() -> None:
     for topic in topics.TOPICS:
-        qos = receive_qos(topic.qos)
+        qos = receive_qos(topic.qos, topic.type)
         assert (qos.reliability, qos.durability) == (topic.qos.reliability,
                                                      topic.qos.durability)
         assert qos.deadline_s is None and qos.depth >= topic.qos.depth

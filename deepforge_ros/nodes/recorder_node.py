@@ -43,11 +43,15 @@ from deepforge_ros.nodes.common import (
     run_node,
 )
 
-# A deeper receive queue than the contract's: depth does not affect matching, and a burst
-# (a transient-local history, images while the executor writes a chunk) should not be dropped.
-MIN_RECEIVE_DEPTH = 50
+# Deeper receive queues than the contract's: depth does not affect matching, and a burst (a
+# transient-local history, a stall of the Python executor while a chunk is compressed or the
+# machine is busy) must not overwrite messages the executor has not taken yet. Images get a
+# shorter queue: each queued frame holds ~300 KB.
+MIN_RECEIVE_DEPTH = 1000
+MIN_RECEIVE_DEPTH_IMAGES = 50
+IMAGE_TYPES = frozenset({"sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"})
 # What an extra topic is requested with: best effort matches reliable and best-effort publishers.
-EXTRA_TOPIC_QOS = QosSpec("best_effort", "volatile", MIN_RECEIVE_DEPTH)
+EXTRA_TOPIC_QOS = QosSpec("best_effort", "volatile", 10)
 FLUSH_CHECKS_PER_PERIOD = 10  # the open chunk's age is checked this often per flush period
 
 
@@ -74,11 +78,12 @@ def _check_extra_topics(value: Any) -> str | None:
     return None
 
 
-def receive_qos(spec: QosSpec) -> QosSpec:
-    """What the recorder requests for a topic offered with ``spec``: the same reliability and
-    durability (so a transient-local history reaches it), a deeper queue, and no deadline (a
-    requested deadline would refuse publishers that promise none)."""
-    return QosSpec(spec.reliability, spec.durability, max(spec.depth, MIN_RECEIVE_DEPTH))
+def receive_qos(spec: QosSpec, type_name: str) -> QosSpec:
+    """What the recorder requests for a topic of ``type_name`` offered with ``spec``: the same
+    reliability and durability (so a transient-local history reaches it), a deeper queue, and
+    no deadline (a requested deadline would refuse publishers that promise none)."""
+    floor = MIN_RECEIVE_DEPTH_IMAGES if type_name in IMAGE_TYPES else MIN_RECEIVE_DEPTH
+    return QosSpec(spec.reliability, spec.durability, max(spec.depth, floor))
 
 
 PARAMS = (
@@ -124,7 +129,7 @@ class RecorderNode(DeepForgeNode):
                 self.bag.add_topic(resolved, type_name, qos)
                 self._recording.append(self.create_subscription(
                     classes[type_name], name, self._callback(resolved),
-                    qos_profile(receive_qos(qos)), raw=True))
+                    qos_profile(receive_qos(qos, type_name)), raw=True))
         except MessageDefinitionError as error:
             self.bag.close()
             raise ParameterError(str(error)) from None
