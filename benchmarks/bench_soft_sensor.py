@@ -2,9 +2,16 @@
 the FE plant's time for the same prediction, and training seconds per epoch at 6000 samples.
 Writes benchmarks/results/soft_sensor.json.
 
+``predict`` runs the frozen numpy copy of the network (``deepforge_ros.model.frozen``); the
+torch path it replaced (validate, normalize, ``DeepForgeNet`` under ``torch.inference_mode`` on
+one thread, denormalize) is timed in the same run as ``torch_reference``, with the parts of
+both. ``--compare-dataset NPZ`` adds the largest difference between the two over every sample
+of a dataset (physical units and % of the channel's range).
+
 Run: `source env.sh && python -m benchmarks.bench_soft_sensor [--checkpoint PT]
-[--dataset NPZ --train-epochs 3]`. Without a checkpoint (none trained yet) an untrained network
-of the reference architecture is timed: the speed does not depend on the weight values.
+[--compare-dataset NPZ] [--dataset NPZ --train-epochs 3]`. Without a checkpoint (none trained
+yet) an untrained network of the reference architecture is timed: the speed does not depend on
+the weight values.
 """
 
 from __future__ import annotations
@@ -21,12 +28,18 @@ from typing import Any
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from benchmarks.machine import describe
 from deepforge_ros import layout
 from deepforge_ros.model.checkpoint import Checkpoint
 from deepforge_ros.model.data import Normalization
-from deepforge_ros.model.inference import SoftSensor, decision_inputs, default_checkpoint_path
+from deepforge_ros.model.inference import (
+    SoftSensor,
+    decision_inputs,
+    default_checkpoint_path,
+    validate_inputs,
+)
 from deepforge_ros.model.network import build_network, parameter_count
 from sim_plant.dataset import Dataset, load
 from sim_plant.process import Plant, Strategy
@@ -65,27 +78,54 @@ def _stats(ms: np.ndarray) -> dict[str, float]:
             "min_ms": float(ms.min()), "n": len(ms)}
 
 
+def torch_reference(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The torch path ``predict`` had before the frozen network: the same checks, the torch
+    normalization and ``DeepForgeNet`` under inference mode (the caller sets the threads)."""
+    c, r = (torch.from_numpy(a) for a in validate_inputs(contours, rows))
+    norm = sensor.normalization
+    with torch.inference_mode():
+        out = sensor.network(norm.contours(c, (c != 0).any(2)), norm.strategy(r, (r != 0).any(2)))
+        return norm.physical_outputs(out).numpy()
+
+
 def latency(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray,
             n: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    torch.set_num_threads(2)  # a caller with its own setting: predict switches to 1 and back
-    out["predict_batch1_caller_2_threads"] = _stats(
-        _times_ms(lambda: sensor.predict(contours, rows), n, 200))
-    torch.set_num_threads(1)
+    with threadpool_limits(2, user_api="blas"):  # a caller with its own setting: predict
+        out["predict_batch1_caller_2_threads"] = _stats(  # switches to 1 and back
+            _times_ms(lambda: sensor.predict(contours, rows), n, 200))
     out["predict_batch1"] = _stats(_times_ms(lambda: sensor.predict(contours, rows), n, 200))
-    net, norm = sensor.network, sensor.normalization
+    frozen, norm = sensor.frozen, sensor.normalization
     c, r = torch.from_numpy(contours[None]), torch.from_numpy(rows[None])
     with torch.inference_mode():
         x = norm.contours(c, (c != 0).any(2))
         s = norm.strategy(r, (r != 0).any(2))
-        features = net.conv(x).transpose(1, 2).contiguous()
-        joint = torch.rand(1, layout.N_CONTOUR * net.config.gru_hidden + 9)
+    xn, sn = x.numpy(), s.numpy()
+    with threadpool_limits(1, user_api="blas"):
+        pre = frozen.encode(xn)
+        shape = (1, layout.N_CONTOUR, frozen.config.conv_channels[-1])
+        features = np.random.default_rng(0).random(shape, dtype=np.float32)
         out["parts_batch1"] = {
+            "validation": _stats(_times_ms(lambda: validate_inputs(contours, rows), n, 200)),
+            "network_only": _stats(_times_ms(lambda: frozen.forward(xn, sn), n, 200)),
+            "encode_conv_gru_first_layer": _stats(_times_ms(lambda: frozen.encode(xn), n, 200)),
+            "gru_32_steps": _stats(_times_ms(lambda: frozen.gru(features), n, 200)),
+            "decode_linear_head": _stats(_times_ms(lambda: frozen.decode(pre.copy()), n, 200)),
+        }
+    torch.set_num_threads(1)
+    ref: dict[str, Any] = {"predict_batch1": _stats(_times_ms(
+        lambda: torch_reference(sensor, contours[None], rows[None]), n, 200))}
+    net = sensor.network
+    with torch.inference_mode():
+        tfeatures = net.conv(x).transpose(1, 2).contiguous()
+        joint = torch.rand(1, layout.N_CONTOUR * net.config.gru_hidden + 9)
+        ref["parts_batch1"] = {
             "network_only": _stats(_times_ms(lambda: net(x, s), n, 200)),
             "conv": _stats(_times_ms(lambda: net.conv(x), n, 200)),
-            "gru_32_steps": _stats(_times_ms(lambda: net.gru(features), n, 200)),
+            "gru_32_steps": _stats(_times_ms(lambda: net.gru(tfeatures), n, 200)),
             "linear_head": _stats(_times_ms(lambda: net.head(joint), n, 200)),
         }
+    out["torch_reference"] = ref
     return out
 
 
@@ -101,7 +141,33 @@ def throughput(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray,
         out[f"threads_{threads}"] = {**_stats(ms),
                                      "samples_per_s": MPC_GRID_BATCH / (np.median(ms) / 1e3)}
     sensor.num_threads = 1
+    torch.set_num_threads(1)
+    ms = _times_ms(lambda: torch_reference(sensor, batch_c, batch_r), reps, 3)
+    out["torch_reference_threads_1"] = {**_stats(ms),
+                                        "samples_per_s": MPC_GRID_BATCH / (np.median(ms) / 1e3)}
     return out
+
+
+def frozen_vs_torch(sensor: SoftSensor, dataset_path: str) -> dict[str, Any]:
+    """Largest |frozen - torch| over every (cycle, k) sample of a dataset, per channel."""
+    from deepforge_ros.model.data import make_samples, select_contours, strategy_rows
+
+    dataset = load(dataset_path)
+    _, contours = select_contours(dataset)
+    samples = make_samples(contours, strategy_rows(dataset), dataset.states,
+                           dataset.cycle_index)
+    torch.set_num_threads(1)
+    worst = np.zeros(layout.N_CHANNELS)
+    for start in range(0, len(samples), 500):
+        c = samples.contours_c[start:start + 500]
+        r = samples.rows[start:start + 500]
+        diff = np.abs(sensor.predict(c, r) - torch_reference(sensor, c, r))
+        worst = np.maximum(worst, diff.max(axis=(0, 2, 3)))
+    _, scale = sensor.normalization.lo_and_scale("output")
+    return {"dataset": dataset_path, "samples": len(samples),
+            "max_abs_diff": dict(zip(layout.CHANNELS, worst.tolist(), strict=True)),
+            "max_abs_diff_pct_of_range": dict(zip(
+                layout.CHANNELS, (100.0 * worst / scale).tolist(), strict=True))}
 
 
 def plant_time(strategy: Strategy, reps: int) -> tuple[dict[str, Any], np.ndarray]:
@@ -156,6 +222,8 @@ def main() -> None:
     parser.add_argument("--dataset", default=None, help="replicated to 6000 samples to time "
                         "training (skipped without)")
     parser.add_argument("--train-epochs", type=int, default=3)
+    parser.add_argument("--compare-dataset", default=None, help="max |frozen - torch| over "
+                        "every sample of this dataset")
     args = parser.parse_args()
     threads = torch.get_num_threads()
     sensor, source = _sensor(args.checkpoint)
@@ -180,6 +248,10 @@ def main() -> None:
         "plant_cycle_s_vs_grid_batch_s": plant["cycle_median_s"] / (
             record["throughput"]["threads_1"]["median_ms"] / 1e3),
     }
+    record["ratios"]["torch_reference_vs_predict_batch1"] = (
+        record["latency"]["torch_reference"]["predict_batch1"]["median_ms"] / median_ms)
+    if args.compare_dataset:
+        record["frozen_vs_torch"] = frozen_vs_torch(sensor, args.compare_dataset)
     if args.dataset:
         record["training"] = training_speed(args.dataset, args.train_epochs)
     torch.set_num_threads(threads)

@@ -45,6 +45,27 @@ IndexArray = npt.NDArray[np.intp]
 N_STRATEGY = N_STRATEGY_ROWS * N_STRATEGY_COLS
 
 
+# Batches of 2..SMALL_BATCH rows multiply by 64-column slices of a weight (views, no copies).
+# OpenBLAS packs the whole right-hand matrix for every product; for a few rows that packing
+# costs more than the arithmetic, slices stay on its unpacked small-matrix path: 12 rows times
+# the 512 x 1024 weight take 0.13 ms instead of 0.31 ms here. One row (gemv) and larger batches
+# are fastest whole.
+SMALL_BATCH = 12
+SLICE_COLUMNS = 64
+
+
+def product(x: Float32Array, weight: Float32Array) -> Float32Array:
+    """``x @ weight`` for (M, K) x (K, N) float32, sliced over N for small M (SMALL_BATCH)."""
+    m, n = len(x), weight.shape[1]
+    if not 1 < m <= SMALL_BATCH or n <= SLICE_COLUMNS:
+        return np.asarray(x @ weight)
+    out = np.empty((m, n), dtype=np.float32)
+    for start in range(0, n, SLICE_COLUMNS):
+        stop = start + SLICE_COLUMNS
+        np.matmul(x, weight[:, start:stop], out=out[:, start:stop])
+    return out
+
+
 def _f32(value: Any) -> Float32Array:
     """A torch tensor as a C-contiguous float32 numpy copy."""
     return np.array(value.detach().cpu().numpy(), dtype=np.float32, order="C")
@@ -53,7 +74,8 @@ def _f32(value: Any) -> Float32Array:
 @dataclass(frozen=True, eq=False)
 class OutputSubset:
     """Some outputs of the network: flat indices into the (6, 21, 11) state and the columns of
-    the output layer that compute them (weight (in, n), bias (n,))."""
+    the output layer that compute them (weight (in, n), a view for a contiguous range; bias
+    (n,))."""
 
     indices: IndexArray
     weight: Float32Array
@@ -104,11 +126,14 @@ class FrozenNetwork:
         if len(index) == 0 or index.min() < 0 or index.max() >= self.n_outputs:
             raise ValueError(f"output indices must be a non-empty selection of 0..."
                              f"{self.n_outputs - 1}")
-        if not self._layers:
-            raise ValueError("a network without hidden layers has no output layer to slice")
         weight, bias = self._layers[-1]
-        return OutputSubset(index, np.ascontiguousarray(weight[:, index]),
-                            np.ascontiguousarray(bias[index]))
+        first = int(index[0])
+        if np.array_equal(index, np.arange(first, first + len(index))):
+            # A contiguous range (field A spans whole rows of the grid): a view of the
+            # weight, so its columns are the ones a full decode reads (shared cache lines).
+            return OutputSubset(index, weight[:, first:first + len(index)],
+                                bias[first:first + len(index)])
+        return OutputSubset(index, np.ascontiguousarray(weight[:, index]), bias[index])
 
     # ------------------------------------------------------------------ parts
     def encode(self, contours: Float32Array) -> Float32Array:
@@ -128,14 +153,14 @@ class FrozenNetwork:
             x += bias
             np.maximum(x, 0.0, out=x)
             x = x.reshape(p, n, -1)
-        sequence = self._gru(x)  # (P, 32 * hidden), point-major like torch's flatten
+        sequence = self.gru(x)  # (P, 32 * hidden), point-major like torch's flatten
         if self.config.relu_after_gru:
             np.maximum(sequence, 0.0, out=sequence)
-        out = sequence @ self._w1_contour
+        out = product(sequence, self._w1_contour)
         out += self._b1
         return out
 
-    def _gru(self, x: Float32Array) -> Float32Array:
+    def gru(self, x: Float32Array) -> Float32Array:
         """torch.nn.GRU (one layer, batch_first, h_0 = 0) over (P, 32, C) -> (P, 32 * hidden).
 
         torch's equations: r, z = sigmoid(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z}),
@@ -183,7 +208,7 @@ class FrozenNetwork:
         for i, (weight, bias) in enumerate(self._layers):
             if i == last and outputs is not None:
                 weight, bias = outputs.weight, outputs.bias
-            x = x @ weight
+            x = product(x, weight)
             x += bias
             if i < last:
                 np.maximum(x, 0.0, out=x)
