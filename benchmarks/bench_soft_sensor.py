@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -255,6 +256,7 @@ def main() -> None:
     if args.dataset:
         record["training"] = training_speed(args.dataset, args.train_epochs)
     torch.set_num_threads(threads)
+    record["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(record, indent=2) + "\n")
     print(json.dumps(record, indent=2))

@@ -7,15 +7,17 @@ the trained soft sensor in the closed-loop tests."""
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import torch
 
+from benchmarks.bench_mpc import TorchReference, histories
 from deepforge_ros import layout
 from deepforge_ros.control import History, MPCSettings, WaitTimeMPC
 from deepforge_ros.control.mpc import grid_combinations
-from deepforge_ros.model.inference import SoftSensor, validate_inputs
+from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.spec import PartSpec
 
 SPEC = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=35.0, safety_margin_um=1.0,
@@ -134,32 +136,10 @@ def test_settings_are_validated() -> None:
 
 
 # --------------------------------------------------------------------------- shipped model
-class TorchReference:
-    """The shipped soft sensor as it was called before the frozen numpy path: validate,
-    normalize, the torch network (one thread), denormalize."""
-
-    def __init__(self, sensor: SoftSensor) -> None:
-        self.sensor = sensor
-
-    def predict(self, contours_c, strategy_rows):  # type: ignore[no-untyped-def]
-        c, r = (torch.from_numpy(a) for a in validate_inputs(contours_c, strategy_rows))
-        norm = self.sensor.normalization
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with torch.inference_mode():
-                out = self.sensor.network(norm.contours(c, (c != 0).any(2)),
-                                          norm.strategy(r, (r != 0).any(2)))
-                return norm.physical_outputs(out).numpy()
-        finally:
-            torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def paper_histories() -> list[History]:
     """The paper case's three decision points (plant + camera), and two disturbed first
     decisions (cold oven, long transport; hot oven, no transport)."""
-    from benchmarks.bench_mpc import histories
     from sim_plant.process import Plant
 
     out = histories()
@@ -170,10 +150,20 @@ def paper_histories() -> list[History]:
     return out
 
 
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """The torch path as it ran in the soft sensor: one intra-op thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.usefixtures("one_torch_thread")
 def test_grid_decisions_equal_the_torch_reference(paper_histories: list[History]) -> None:
     """The factorized rollouts (shared encodings, grain-only last stroke, frozen network) make
     the same decisions as the plain torch path on the shipped model, with the same costs, and
-    predict the same grain sizes within float rounding."""
+    predict the same states within float rounding."""
     sensor = SoftSensor.load()
     fast = WaitTimeMPC(sensor, MPCSettings(optimizer="grid"))
     reference = WaitTimeMPC(TorchReference(sensor), MPCSettings(optimizer="grid"))
