@@ -407,6 +407,13 @@ def test_encode_decode_equals_predict_and_validates(trained: Path, dataset: Data
     assert part.shape == (6, len(grain_a))
     np.testing.assert_allclose(part, expected.reshape(6, -1)[:, grain_a], rtol=0, atol=1e-4)
     assert np.array_equal(part, sensor.decode(encoding, r, index, grain_a))  # deterministic
+    # decode = hidden + outputs; a kept hidden state gives some samples' other outputs.
+    hidden = sensor.hidden(encoding, r, index)
+    assert not hidden.activations.flags.writeable and len(hidden) == 6
+    assert np.array_equal(sensor.outputs(hidden, grain_a), part)
+    two = sensor.outputs(hidden, None, [4, 1])
+    assert two.shape == (2, 6, 21, 11)
+    assert float((np.abs(two - expected[[4, 1]]) / scale[:, None, None]).max()) < 1e-5
     with pytest.raises(ValueError, match="contour_index"):
         sensor.decode(encoding, r, index + 1)
     with pytest.raises(ValueError, match="contour_index"):

@@ -22,9 +22,9 @@ Both evaluate candidates with the same exact shortcuts of a factorized predictor
 per distinct contour window (at a level of the grid's tree, the continuations of a prefix
 share its contours: 144 encodings for 1728 candidates at decision 1), the last level computes
 only the grain size inside field A (209 of the 1386 outputs) and no contour, and the chosen
-plan's final state is then computed in full once. So the comparison of the two measures the
-search, not two ways of calling the network. A predictor with ``predict`` only gets the same
-results through ``predict`` (no shortcuts).
+plan's other outputs then cost one product of the output layer. So the comparison of the two
+measures the search, not two ways of calling the network. A predictor with ``predict`` only
+gets the same results through ``predict`` (no shortcuts).
 
 Bad history (a missing or non-finite contour, a stroke out of order) never raises out of
 ``plan``: it yields a fallback plan (``fallback=True``, the press's default waits) with the
@@ -64,20 +64,24 @@ class Predictor(Protocol):
 
 @runtime_checkable
 class FactorizedPredictor(Protocol):
-    """A predictor split at the contour branch (``SoftSensor.encode`` / ``decode``):
-    ``decode(encode(c), r, index, outputs)`` equals ``predict(c[index], r)`` restricted to the
-    flat ``outputs`` (all when None), up to float rounding. The encoding is opaque here."""
+    """A predictor in three stages (``SoftSensor.encode`` / ``hidden`` / ``outputs``):
+    ``outputs(hidden(encode(c), r, index), outputs, samples)`` equals
+    ``predict(c[index], r)[samples]`` restricted to the flat ``outputs`` (all when None), up to
+    float rounding. Encodings and hidden states are opaque here."""
 
     def encode(self, contours_c: npt.ArrayLike) -> Any: ...
 
-    def decode(self, encoding: Any, strategy_rows: npt.ArrayLike,
-               contour_index: npt.ArrayLike, outputs: npt.ArrayLike | None = None
-               ) -> npt.NDArray[np.float32]: ...
+    def hidden(self, encoding: Any, strategy_rows: npt.ArrayLike,
+               contour_index: npt.ArrayLike) -> Any: ...
+
+    def outputs(self, hidden: Any, outputs: npt.ArrayLike | None = None,
+                samples: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]: ...
 
 
 class PredictOnly:
-    """``FactorizedPredictor`` for a predictor with ``predict`` only: the encoding is the
-    contours themselves; ``decode`` predicts every sample in full (same results, no savings)."""
+    """``FactorizedPredictor`` for a predictor with ``predict`` only: the encoding and the hidden
+    state are the inputs themselves, ``outputs`` predicts the samples in full (the same results,
+    no savings)."""
 
     def __init__(self, predictor: Predictor) -> None:
         self.predictor = predictor
@@ -85,11 +89,19 @@ class PredictOnly:
     def encode(self, contours_c: npt.ArrayLike) -> npt.NDArray[np.float32]:
         return np.asarray(contours_c, dtype=np.float32)
 
-    def decode(self, encoding: npt.NDArray[np.float32], strategy_rows: npt.ArrayLike,
-               contour_index: npt.ArrayLike, outputs: npt.ArrayLike | None = None
-               ) -> npt.NDArray[np.float32]:
-        states = np.asarray(self.predictor.predict(encoding[np.asarray(contour_index)],
-                                                   strategy_rows), dtype=np.float32)
+    def hidden(self, encoding: npt.NDArray[np.float32], strategy_rows: npt.ArrayLike,
+               contour_index: npt.ArrayLike
+               ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        return encoding[np.asarray(contour_index)], np.asarray(strategy_rows, dtype=np.float32)
+
+    def outputs(self, hidden: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]],
+                outputs: npt.ArrayLike | None = None, samples: npt.ArrayLike | None = None
+                ) -> npt.NDArray[np.float32]:
+        contours, rows = hidden
+        if samples is not None:
+            index = np.asarray(samples, dtype=np.intp).reshape(-1)
+            contours, rows = contours[index], rows[index]
+        states = np.asarray(self.predictor.predict(contours, rows), dtype=np.float32)
         if outputs is None:
             return states
         return states.reshape(len(states), -1)[:, np.asarray(outputs, dtype=np.intp)]
@@ -330,16 +342,16 @@ class WaitTimeMPC:
 
     def _level(self, history: History, j: int, contours_c: npt.NDArray[np.float32],
                waits: FloatArray, parent: npt.NDArray[np.intp],
-               outputs: npt.NDArray[np.intp] | None
-               ) -> tuple[Any, npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+               outputs: npt.NDArray[np.intp] | None) -> tuple[Any, npt.NDArray[np.float32]]:
         """One stroke j of a rollout: P prefixes with their contours s0..s_{j-1} (P, j, 32),
         M candidates with their waits wt_k..wt_j (M, j - k + 1), candidate i continuing prefix
-        ``parent[i]``. Returns the prefixes' encoding, the candidates' rows and their
-        predicted y_j (M, 6, 21, 11), or (M, n) of ``outputs``."""
+        ``parent[i]``. Returns the candidates' hidden state and their predicted y_j
+        (M, 6, 21, 11), or (M, n) of ``outputs``."""
         pad = np.zeros((len(waits), N - j))
         rows = decision_rows(j, self._rows(history, np.concatenate([waits, pad], axis=1)))
         encoding = self._model.encode(decision_contours(j, contours_c))
-        return encoding, rows, np.asarray(self._model.decode(encoding, rows, parent, outputs))
+        hidden = self._model.hidden(encoding, rows, parent)
+        return hidden, np.asarray(self._model.outputs(hidden, outputs))
 
     def _rollout(self, history: History, contours: list[npt.NDArray[np.float32]],
                  remaining: FloatArray, final_outputs: npt.NDArray[np.intp] | None = None
@@ -354,11 +366,11 @@ class WaitTimeMPC:
         each = np.arange(m)
         predicted: list[npt.NDArray[np.floating]] = []
         for j in range(k, N):
-            _, _, states = self._level(history, j, seq, remaining[:, :j - k + 1], each, None)
+            _, states = self._level(history, j, seq, remaining[:, :j - k + 1], each, None)
             contour = np.asarray(self.contour_from_state(states), dtype=np.float32)
             predicted.append(contour)
             seq = np.concatenate([seq, contour[:, None]], axis=1)
-        _, _, final = self._level(history, N, seq, remaining, each, final_outputs)
+        _, final = self._level(history, N, seq, remaining, each, final_outputs)
         return final, predicted
 
     def _rollout_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
@@ -384,19 +396,17 @@ class WaitTimeMPC:
         tree: list[npt.NDArray[np.floating]] = []  # per stroke j < N: each candidate's s_j
         for j in range(k, N):
             waits, parent = expand(waits)
-            _, _, states = self._level(history, j, seq, waits, parent, None)
+            _, states = self._level(history, j, seq, waits, parent, None)
             contour = np.asarray(self.contour_from_state(states), dtype=np.float32)
             seq = np.concatenate([seq[parent], contour[:, None]], axis=1)
             tree.append(contour)
         # The last stroke: only the grain size in field A, no contour.
         waits, parent = expand(waits)
-        encoding, rows, grain = self._level(history, N, seq, waits, parent,
-                                            self._grain_outputs)
+        hidden, grain = self._level(history, N, seq, waits, parent, self._grain_outputs)
         violations = np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
         best = self._best(waits, violations)
-        # The chosen plan's final state in full (its prefix's encoding is reused).
-        final = np.asarray(self._model.decode(encoding, rows[best:best + 1],
-                                              parent[best:best + 1]))[0]
+        # The chosen plan's final state in full: its output layer from the kept hidden state.
+        final = np.asarray(self._model.outputs(hidden, None, [best]))[0]
         path = [level[best // (len(waits) // len(level))] for level in tree]
         return waits, violations, best, final, path
 

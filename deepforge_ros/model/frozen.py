@@ -19,8 +19,10 @@ their contours and only one output channel is wanted)::
 - ``encode``: conv + GRU + the contour columns of the first linear layer (with its bias), the
   part that depends on the contours only, computed once per distinct contour window;
 - ``strategy_part``: the 9 strategy columns of the first linear layer, per sample;
-- ``decode``: ReLU, the hidden layers and the output layer, optionally restricted to some
-  outputs (``OutputSubset``: those columns of its weight only, so the others cost nothing).
+- ``decode`` = ``output(hidden(.))``: ReLU and the hidden layers (``hidden``), then the output
+  layer (``output``), optionally restricted to some outputs (``OutputSubset``: those columns of
+  its weight only, so the others cost nothing); kept hidden activations give any sample's
+  other outputs later for one more product.
 
 Weights are copied at construction: later changes to the torch module are not seen. Threads:
 numpy's BLAS picks its own thread count; ``BlasThreads`` sets it for the duration of a call.
@@ -93,12 +95,12 @@ class FrozenNetwork:
         config = network.config
         self.config = config
         self.n_points = layout.N_CONTOUR
-        self.hidden = config.gru_hidden
+        self.gru_hidden = config.gru_hidden
         self.kernel_size = config.kernel_size
         # Conv1d weight (out, in, k) as one im2col matrix (k * in, out): row k * in + c.
         self._conv = [(np.ascontiguousarray(_f32(m.weight).transpose(2, 1, 0).reshape(
             -1, m.out_channels)), _f32(m.bias)) for m in network.conv if isinstance(m, nn.Conv1d)]
-        h = self.hidden
+        h = self.gru_hidden
         gru = network.gru
         self._w_ih = np.ascontiguousarray(_f32(gru.weight_ih_l0).T)  # (C, 3h), gates r, z, n
         self._b_ih = _f32(gru.bias_ih_l0)
@@ -165,7 +167,7 @@ class FrozenNetwork:
 
         torch's equations: r, z = sigmoid(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z}),
         n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), h' = n + z * (h - n)."""
-        p, n, h = len(x), self.n_points, self.hidden
+        p, n, h = len(x), self.n_points, self.gru_hidden
         gates_in = (x.reshape(p * n, -1) @ self._w_ih).reshape(p, n, 3 * h)
         gates_in += self._b_ih
         gates_in = gates_in.transpose(1, 0, 2)  # time-major (32, P, 3h)
@@ -199,20 +201,29 @@ class FrozenNetwork:
         """(M, 9) normalized strategy -> (M, H1): its share of the first layer's pre-activation."""
         return np.asarray(strategy, dtype=np.float32).reshape(-1, N_STRATEGY) @ self._w1_strategy
 
-    def decode(self, pre_activation: Float32Array, outputs: OutputSubset | None = None
-               ) -> Float32Array:
-        """(M, H1) first-layer pre-activation -> (M, 1386) normalized outputs, or (M, n) for
-        an ``OutputSubset``. ``pre_activation`` is overwritten (ReLU in place)."""
+    def hidden(self, pre_activation: Float32Array) -> Float32Array:
+        """(M, H1) first-layer pre-activation -> (M, H_last) the last hidden layer (after its
+        ReLU): everything but the output layer. ``pre_activation`` is overwritten."""
         x = np.maximum(pre_activation, 0.0, out=pre_activation)
-        last = len(self._layers) - 1
-        for i, (weight, bias) in enumerate(self._layers):
-            if i == last and outputs is not None:
-                weight, bias = outputs.weight, outputs.bias
+        for weight, bias in self._layers[:-1]:
             x = product(x, weight)
             x += bias
-            if i < last:
-                np.maximum(x, 0.0, out=x)
+            np.maximum(x, 0.0, out=x)
         return x
+
+    def output(self, hidden: Float32Array, outputs: OutputSubset | None = None
+               ) -> Float32Array:
+        """(M, H_last) last hidden layer -> (M, 1386) normalized outputs, or (M, n) of an
+        ``OutputSubset`` (only those columns of the output layer)."""
+        weight, bias = self._layers[-1] if outputs is None else (outputs.weight, outputs.bias)
+        out = product(hidden, weight)
+        out += bias
+        return out
+
+    def decode(self, pre_activation: Float32Array, outputs: OutputSubset | None = None
+               ) -> Float32Array:
+        """``output(hidden(pre_activation), outputs)``; ``pre_activation`` is overwritten."""
+        return self.output(self.hidden(pre_activation), outputs)
 
     def forward(self, contours: Float32Array, strategy: Float32Array) -> Float32Array:
         """(B, 3, 32) normalized contours, (B, 9) normalized strategy -> (B, 1386)."""

@@ -15,7 +15,9 @@ lasts, and is skipped when the count already matches.
 ``SoftSensor.encode`` + ``SoftSensor.decode`` are the same prediction split in two, for many
 samples that share a few contour windows (the MPC's rollouts: every continuation of a prefix
 has the prefix's contours), optionally for some outputs only (the grain size in field A): the
-contour branch runs once per distinct window and unused outputs are not computed.
+contour branch runs once per distinct window and unused outputs are not computed. ``decode``
+is itself ``hidden`` + ``outputs``, so that the other outputs of a chosen sample cost one
+product of the output layer.
 
 The checks are done on the whole batch in a few vectorized operations; only when they fail is
 the first offending sample located for the message.
@@ -294,6 +296,20 @@ class ContourEncoding:
         return len(self.pre_activation)
 
 
+@dataclass(frozen=True, eq=False)
+class HiddenState:
+    """M samples through the network up to its output layer (``SoftSensor.hidden``).
+
+    Attributes:
+        activations: (M, H_last) read-only, the last hidden layer after its ReLU.
+    """
+
+    activations: npt.NDArray[np.float32]
+
+    def __len__(self) -> int:
+        return len(self.activations)
+
+
 class SoftSensor:
     """A loaded soft sensor (network + normalization).
 
@@ -378,7 +394,8 @@ class SoftSensor:
         ``decode(encode(c), r, index)`` equals ``predict(c[index], r)`` up to float rounding,
         but each distinct window goes through the conv + GRU once (the MPC's rollouts: all
         continuations of a prefix share its contours), and with ``outputs`` only those outputs
-        are computed (the output layer's other columns are skipped).
+        are computed (the output layer's other columns are skipped). The same as
+        ``outputs(hidden(encoding, strategy_rows, contour_index), outputs)``.
 
         Args:
             encoding: from ``encode`` (P windows).
@@ -390,6 +407,12 @@ class SoftSensor:
         Returns:
             (M, 6, 21, 11) states, or (M, len(outputs)) physical values of those outputs.
         """
+        return self.outputs(self.hidden(encoding, strategy_rows, contour_index), outputs)
+
+    def hidden(self, encoding: ContourEncoding, strategy_rows: ArrayLike,
+               contour_index: npt.ArrayLike) -> HiddenState:
+        """The first part of ``decode``: M samples (arguments as there) through the network up
+        to its output layer, for ``outputs``."""
         rows = _batch(_as_array(strategy_rows, "strategy_rows"), strategy_rows, "strategy_rows",
                       (N_STRATEGY_ROWS, N_STRATEGY_COLS), need_one=False)
         index = np.asarray(contour_index)
@@ -400,13 +423,31 @@ class SoftSensor:
                              f"shape {index.shape} {index.dtype}")
         row_present, stroke_one = check_rows(rows)
         check_pairing(encoding.present[index], row_present)
+        changed = self._threads.set(self.num_threads)
+        try:
+            pre = encoding.pre_activation[index]  # a copy: the layers work in place
+            pre += self.frozen.strategy_part(self._normalized_rows(rows, row_present,
+                                                                   stroke_one))
+            activations = self.frozen.hidden(pre)
+        finally:
+            self._threads.restore(changed)
+        activations.flags.writeable = False
+        return HiddenState(activations)
+
+    def outputs(self, hidden: HiddenState, outputs: npt.ArrayLike | None = None,
+                samples: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]:
+        """The second part of ``decode``: the output layer of some samples of ``hidden`` (all
+        when None), for all outputs -> (S, 6, 21, 11) states, or for the flat ``outputs`` ->
+        (S, len(outputs)) physical values. Only the requested columns and rows are computed, so
+        a caller can rank many samples on a few outputs and then get one sample's full state
+        for a single product (the MPC's chosen plan)."""
+        activations = hidden.activations
+        if samples is not None:
+            activations = activations[np.asarray(samples, dtype=np.intp).reshape(-1)]
         subset = None if outputs is None else self._subset(outputs)
         changed = self._threads.set(self.num_threads)
         try:
-            pre = encoding.pre_activation[index]  # a copy: decode works in place
-            pre += self.frozen.strategy_part(self._normalized_rows(rows, row_present,
-                                                                   stroke_one))
-            out = self.frozen.decode(pre, subset)
+            out = self.frozen.output(activations, subset)
         finally:
             self._threads.restore(changed)
         out = self._physical(out, subset)
