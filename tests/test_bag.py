@@ -392,3 +392,20 @@ def test_bad_bag_paths_give_one_clear_error(tmp_path: Path,
     (copy / "metadata.yaml").write_text("just: [text")
     with pytest.raises(BagError, match="not a rosbag2 metadata file"):
         BagReader(copy)
+
+
+def test_a_damaged_summary_falls_back_to_scanning(tmp_path: Path) -> None:
+    written = write_sample_bag(tmp_path / "bag")
+    data = bytearray(next((tmp_path / "bag").glob("*.mcap")).read_bytes())
+    summary_start = struct.unpack("<Q", data[-37 + 9:-37 + 17])[0]
+    data[summary_start:summary_start + 16] = b"\xff" * 16
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(data)
+    with BagReader(damaged) as reader:
+        assert not reader.summary.finalized and not reader.summary.truncated
+        assert any("unreadable summary" in note for note in reader.summary.notes)
+        assert reader.summary.message_count == sum(len(v) for v in written.values())
+        got: dict[str, list[bytes]] = {}
+        for message in reader.messages():
+            got.setdefault(message.topic, []).append(message.data)
+    assert got == written

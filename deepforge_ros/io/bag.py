@@ -733,7 +733,13 @@ class _McapFile:
     def _from_summary(self) -> None:
         self._handle.seek(0)
         reader = make_reader(self._handle)
-        summary = reader.get_summary()
+        try:
+            summary = reader.get_summary()
+        except _CORRUPT as error:
+            self.notes.append(f"{self.path.name}: unreadable summary ({error!r}): scanning "
+                              "its records instead")
+            self._scan()
+            return
         if summary is None or (summary.statistics and summary.statistics.message_count
                                and not summary.chunk_indexes):
             self._scan()  # unchunked or index-less file: no shortcut
@@ -809,7 +815,7 @@ class _McapFile:
             self.notes.append(f"{self.path.name}: cut off at byte {offset} of {self.size} (the "
                               "writer was killed while writing): read up to its last complete "
                               "chunk")
-        else:
+        elif not self.notes:
             self.notes.append(f"{self.path.name}: not finalized (no summary; the writer did not "
                               "close it): read by scanning its chunks")
 
