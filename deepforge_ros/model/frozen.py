@@ -6,10 +6,10 @@ call of a network this small: torch's GRU runs 32 steps of about ten tiny operat
 a step. Here the GRU's input projections for all 32 steps are one matrix product and each step
 is one small matrix product plus seven numpy ufuncs writing into preallocated buffers (~4 us);
 the matrix products go to the BLAS that numpy ships (OpenBLAS), which on this project's CPU
-(AMD EPYC) is 1.2-1.8x faster than the MKL inside the torch wheel for these shapes, with the
-weights stored (in, out) so that products with a few rows need no repacking. Results equal
-torch's up to float rounding (~1e-6 of the normalized range; tests/test_model.py). Measured in
-benchmarks/bench_soft_sensor.py.
+(AMD EPYC) is 1.1-1.8x faster than the MKL inside the torch wheel for these shapes, with the
+weights stored (in, out) (for a few rows 2-3x faster than (out, in) with a transpose flag).
+Results equal torch's up to float rounding (~1e-6 of the normalized range;
+tests/test_model.py). Measured in benchmarks/bench_soft_sensor.py.
 
 The network is split where its algebra allows (the MPC's grid search: many candidates share
 their contours and only one output channel is wanted)::
