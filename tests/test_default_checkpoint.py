@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from deepforge_ros import layout
 from deepforge_ros.model.checkpoint import compute_model_id, load_checkpoint
@@ -31,17 +32,26 @@ def sensor() -> SoftSensor:
 
 
 @pytest.fixture(scope="module")
-def fresh_errors(sensor: SoftSensor) -> dict[str, float]:
+def fresh() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(contours, rows, true states) of the 3 samples of each fresh cycle."""
     plant = Plant()
-    strategies = sample_strategies(FRESH_CYCLES, seed=FRESH_SEED)
-    pred, true = [], []
-    for strategy in strategies:
+    contours, rows, true = [], [], []
+    for strategy in sample_strategies(FRESH_CYCLES, seed=FRESH_SEED):
         result = plant.simulate(strategy)
         for k in (1, 2, 3):
             c, r = decision_inputs(k, result.observed_contours_c, strategy.rows())
-            pred.append(sensor.predict(c, r)[0])
+            contours.append(c)
+            rows.append(r)
             true.append(result.states[k - 1])
-    error = np.abs(np.array(pred) - np.array(true))
+    return np.array(contours), np.array(rows), np.array(true)
+
+
+@pytest.fixture(scope="module")
+def fresh_errors(sensor: SoftSensor, fresh: tuple[np.ndarray, np.ndarray, np.ndarray]
+                 ) -> dict[str, float]:
+    contours, rows, true = fresh
+    pred = [sensor.predict(c, r)[0] for c, r in zip(contours, rows, strict=True)]
+    error = np.abs(np.array(pred) - true)
     norm = sensor.normalization
     span = np.asarray(norm.output_hi, dtype=np.float64) - np.asarray(norm.output_lo)
     mae = error.transpose(1, 0, 2, 3).reshape(layout.N_CHANNELS, -1).mean(axis=1)
@@ -61,3 +71,20 @@ def test_default_checkpoint_loads_and_its_id_matches_its_content() -> None:
 def test_meets_paper_accuracy_on_fresh_cycles(fresh_errors: dict[str, float],
                                               channel: str) -> None:
     assert fresh_errors[channel] <= MARGIN * PAPER_TARGET_PCT[channel], fresh_errors
+
+
+def test_inference_equals_the_torch_network(sensor: SoftSensor,
+                                            fresh: tuple[np.ndarray, np.ndarray, np.ndarray]
+                                            ) -> None:
+    """``predict`` (the frozen numpy network) gives the shipped torch network's fields up to
+    float rounding: within 1e-5 of each channel's range, one sample at a time and batched."""
+    contours, rows, _ = fresh
+    norm = sensor.normalization
+    c, r = torch.from_numpy(contours), torch.from_numpy(rows)
+    with torch.inference_mode():
+        ref = norm.physical_outputs(sensor.network(norm.contours(c, (c != 0).any(2)),
+                                                   norm.strategy(r, (r != 0).any(2)))).numpy()
+    _, scale = norm.lo_and_scale("output")
+    single = np.array([sensor.predict(a, b)[0] for a, b in zip(contours, rows, strict=True)])
+    for out in (sensor.predict(contours, rows), single):
+        assert float((np.abs(out - ref) / scale[:, None, None]).max()) < 1e-5
