@@ -66,7 +66,8 @@ class NodeProcess:
         return self.popen.poll() is None
 
     def output(self) -> str:
-        self.log.flush()
+        if not self.log.closed:
+            self.log.flush()
         return self.log_path.read_text(encoding="utf-8", errors="replace")
 
 
@@ -128,6 +129,15 @@ class NodeGraph:
         if proc.running():
             os.kill(proc.pid, sig)
 
+    def kill(self, node: str) -> int:
+        """SIGKILL (a crash: nothing is cleaned up); returns the exit code."""
+        proc = self.processes[node]
+        if proc.running():
+            os.killpg(proc.pid, signal.SIGKILL)
+        code = proc.popen.wait()
+        proc.log.close()
+        return code
+
     def stop(self, node: str, timeout: float = 10.0) -> int:
         """SIGINT, then SIGTERM, then SIGKILL; returns the exit code."""
         proc = self.processes[node]
@@ -144,7 +154,8 @@ class NodeGraph:
             except subprocess.TimeoutExpired:
                 continue
         code = proc.popen.wait()
-        proc.log.close()
+        if not proc.log.closed:
+            proc.log.close()
         return code
 
     def stop_all(self, order: Iterable[str] = ("plant", "soft_sensor", "mpc", "recorder")

@@ -105,6 +105,9 @@ class Estimator:
         now = time.monotonic() if now is None else now
         done: list[Contour] = []
         for request in list(self.pending):
+            if self._superseded(request.event):
+                self.pending.remove(request)  # history (a restart): the press has moved on
+                continue
             newest = self.frames[-1].stamp_ns if self.frames else None
             arrived = newest is not None and newest >= request.event.stamp_ns
             if arrived or now >= request.deadline:
@@ -113,6 +116,15 @@ class Estimator:
         return done
 
     # ------------------------------------------------------------------ work
+    def _superseded(self, event: Event) -> bool:
+        """A stroke start whose contour can no longer serve a decision: its cycle has ended
+        or its wait is over (events replayed from a publisher's history after a restart)."""
+        cycle = self.tracker.get(event.workpiece_id)
+        if cycle is None or cycle.finished or cycle.aborted:
+            return True
+        k, phase = cycle.last
+        return (k, int(phase)) >= (event.stroke_index, int(Phase.WAIT_END))
+
     def _contour(self, event: Event) -> Contour:
         index = event.stroke_index - 1
         max_age_ns = int(self.settings.max_frame_age_s * NS)
