@@ -76,12 +76,15 @@ class NodeGraph:
 
     def __init__(self, log_dir: Path, env: dict[str, str], namespace: str = "press1",
                  overrides: dict[str, dict[str, Any]] | None = None,
-                 remaps: dict[str, list[str]] | None = None) -> None:
+                 remaps: dict[str, list[str]] | None = None, private_clock: bool = False
+                 ) -> None:
         self.log_dir = Path(log_dir)
         self.env = dict(env)
         self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else "/"
         self.overrides = overrides or {}
         self.remaps = remaps or {}
+        # Several presses in one domain: each press's sim time on <ns>/clock, not /clock.
+        self.private_clock = private_clock
         self.params_file = write_overrides(self.log_dir / "params.yaml", self.overrides)
         self.processes: dict[str, NodeProcess] = {}
         self._starts: dict[str, int] = {}
@@ -90,6 +93,8 @@ class NodeGraph:
         cmd = [str(executable(NODE_EXECUTABLES[node])), "--ros-args", "-r",
                f"__ns:={self.namespace}", "--params-file", str(DEFAULT_PARAMS),
                "--params-file", str(self.params_file)]
+        if self.private_clock:
+            cmd += ["-r", f"/clock:={self.namespace.rstrip('/')}/clock"]
         for remap in self.remaps.get(node, []):
             cmd += ["-r", remap]
         return cmd
