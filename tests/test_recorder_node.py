@@ -22,6 +22,7 @@ from typing import IO
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.serialization import deserialize_message
+from rosbags.highlevel import AnyReader
 
 from deepforge_ros.graph import topics
 from deepforge_ros.io.bag import CUSTOM_NAMESPACE_KEY, BagReader
@@ -171,7 +172,43 @@ def test_recorder_records_what_was_published_and_finalizes_on_signal(
     assert values["path"] == str(next(directory.glob("*.mcap")))
     assert int(values["messages"]) > 0 and int(values["file_bytes"]) > 0
     events = topics.resolve(topics.PRESS_EVENTS.name, namespace)
-    assert int(values[f"messages {events}"]) == COUNT
+    # (what it had written when it published that status, which may be before the last event)
+    assert 0 <= int(values[f"messages {events}"]) <= COUNT
+    assert int(values[f"bytes {events}"]) >= 0 and int(values["payload_bytes"]) > 0
+
+
+@pytest.mark.ros
+def test_a_killed_recorder_keeps_what_it_wrote(tmp_path: Path) -> None:
+    """SIGKILL (no shutdown path at all): the chunks written so far stay readable."""
+    directory = tmp_path / "bag"
+    recorder = start_recorder(directory, "", "-p", "diagnostics_period_s:=0.1")
+    try:
+        assert recorder.stdout is not None
+        assert Lines(recorder.stdout).wait_for("recording to ", timeout=30)
+        # its own /diagnostics, 10 per second, are what it records here
+        wait_until_recorded_any(directory, minimum=5, timeout=10)
+        recorder.send_signal(signal.SIGKILL)
+        recorder.wait(timeout=10)
+    finally:
+        stop(recorder)
+    with BagReader(directory) as reader:
+        summary = reader.summary
+        kept = list(reader.messages())
+    assert not summary.finalized and not summary.has_metadata_yaml
+    assert len(kept) >= 5 and all(is_own_status(m.topic, m.data) for m in kept)
+    with AnyReader([next(directory.glob("*.mcap"))]) as any_reader:
+        assert [raw for _, _, raw in any_reader.messages()] == [m.data for m in kept]
+
+
+def wait_until_recorded_any(directory: Path, minimum: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(directory.glob("*.mcap")):
+            with BagReader(directory) as reader:
+                if reader.summary.message_count >= minimum:
+                    return
+        time.sleep(0.1)
+    raise AssertionError(f"fewer than {minimum} messages recorded within {timeout} s")
 
 
 @pytest.mark.ros
