@@ -160,6 +160,7 @@ class PlantNode(DeepForgeNode):
                 if key not in self.answered:
                     self.latencies_ms.append((time.perf_counter() - self.stroke_start_wall)
                                              * 1000.0)
+                    del self.latencies_ms[:-1000]
                 self.answered.add(key)
             self.lock.notify_all()
         if reason is not None:
@@ -274,6 +275,7 @@ class PlantNode(DeepForgeNode):
         with self.lock:
             self.gate.new_workpiece(workpiece)
             self.wait_start_ns = None
+            self.answered = {key for key in self.answered if key[0] == workpiece}
         self._event(workpiece, 0, Phase.TRANSPORT_START, scenario, detail=scenario.name)
         self.get_logger().info(f"{workpiece}: {scenario.name}")
         state = self.plant.start(scenario.oven_temperature_c, scenario.transport_time_s)

@@ -53,6 +53,7 @@ from deepforge_ros.spec import PartSpec, load_spec
 FloatArray = npt.NDArray[np.float64]
 ContourFn = Callable[[npt.NDArray[np.floating]], npt.NDArray[np.floating]]
 N = layout.N_STROKES
+LAST_PLANS_KEPT = 8  # workpieces whose last plan is kept (a lost latest contour falls back on it)
 
 
 class Predictor(Protocol):
@@ -271,7 +272,10 @@ class WaitTimeMPC:
                                       f"{type(error).__name__}: {error}")
         plan.solve_time_ms = (time.perf_counter() - clock) * 1000.0
         if history.workpiece_id:
-            self._last_plan[history.workpiece_id] = plan
+            self._last_plan.pop(history.workpiece_id, None)
+            self._last_plan[history.workpiece_id] = plan  # newest last
+            while len(self._last_plan) > LAST_PLANS_KEPT:
+                del self._last_plan[next(iter(self._last_plan))]
         return plan
 
     def fallback_plan(self, k: int, reason: str) -> Plan:

@@ -58,9 +58,17 @@ class Decider:
                               np.zeros(layout.N_CONTOUR, dtype=np.float32), False,
                               "malformed", contour.frame_age_s)
         known[contour.contour_index] = contour
+        self._forget_old()
+        return self._ready(contour.workpiece_id)
+
+    def _forget_old(self) -> None:
+        """Keep the state of the last few workpieces only (a press runs for months)."""
         while len(self.contours) > self.tracker.keep:
             del self.contours[next(iter(self.contours))]
-        return self._ready(contour.workpiece_id)
+        recent = set(self.contours) | set(self.tracker.cycles)
+        for key in [key for key in self.plans if key[0] not in recent]:
+            del self.plans[key]
+        self.decided = {key for key in self.decided if key[0] in recent}
 
     def _ready(self, workpiece_id: str) -> list[Command]:
         cycle = self.tracker.get(workpiece_id)
