@@ -101,8 +101,7 @@ class PlantNode(DeepForgeNode):
         self.last_rejection = ""
         self.stop = threading.Event()
         self.done = threading.Event()
-        self.clock_pub = self.create_publisher(Clock, topics.CLOCK.name,
-                                               qos_profile(topics.CLOCK.qos))
+        self.clock_pub = self.publisher(topics.CLOCK, Clock)
         self.image_pub = self.publisher(topics.IR_IMAGE, Image)
         self.event_pub = self.publisher(topics.PRESS_EVENTS, PressEvent)
         self.truth_pub = self.publisher(topics.GROUND_TRUTH, MicrostructureField)
@@ -339,6 +338,7 @@ class PlantNode(DeepForgeNode):
         with self.lock:
             self.lock.notify_all()
         self.worker.join(timeout=5.0)
+        super().close()
 
 
 def _three(value: float) -> tuple[float, float, float]:

@@ -5,7 +5,9 @@ descriptors (defaults from ``config/deepforge.yaml``, validated at start and on 
 from __future__ import annotations
 
 import contextlib
+import json
 import sys
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,6 +113,22 @@ def one_of(*choices: str) -> Check:
     return check
 
 
+class CountingPublisher:
+    """An rclpy publisher that counts its messages (everything else is delegated)."""
+
+    def __init__(self, publisher: Any, counts: Counter[str], name: str) -> None:
+        self._publisher = publisher
+        self._counts = counts
+        self._name = name
+
+    def publish(self, msg: Any) -> None:
+        self._publisher.publish(msg)
+        self._counts[self._name] += 1
+
+    def __getattr__(self, attribute: str) -> Any:
+        return getattr(self._publisher, attribute)
+
+
 class DeepForgeNode(Node):
     """A node with validated parameters and a ``/diagnostics`` publisher."""
 
@@ -130,8 +148,8 @@ class DeepForgeNode(Node):
         if problems:
             raise ParameterError("; ".join(problems))
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self._diagnostics = self.create_publisher(
-            DiagnosticArray, topics.DIAGNOSTICS.name, qos_profile(topics.DIAGNOSTICS.qos))
+        self.published: Counter[str] = Counter()  # per contract topic, logged at shutdown
+        self._diagnostics = self.publisher(topics.DIAGNOSTICS, DiagnosticArray)
 
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
@@ -161,8 +179,11 @@ class DeepForgeNode(Node):
         self.get_logger().warning(f"parameter refused: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
-    def publisher(self, topic: Topic, msg_type: Any) -> Any:
-        return self.create_publisher(msg_type, topic.name, qos_profile(topic.qos))
+    def publisher(self, topic: Topic, msg_type: Any) -> CountingPublisher:
+        """A publisher with the contract's QoS that counts what it sends."""
+        return CountingPublisher(
+            self.create_publisher(msg_type, topic.name, qos_profile(topic.qos)),
+            self.published, topic.name)
 
     def subscription(self, topic: Topic, msg_type: Any, callback: Callable[[Any], None],
                      name: str | None = None, raw: bool = False) -> Any:
@@ -185,7 +206,10 @@ class DeepForgeNode(Node):
         self._diagnostics.publish(array)
 
     def close(self) -> None:
-        """Hook: release resources before the node is destroyed (e.g. finalize a file)."""
+        """Release resources before the node is destroyed (subclasses finalize files, stop
+        threads, then call this). Logs what the node published, one JSON line on stdout, so a
+        run can be checked against its bag."""
+        print(f"published {json.dumps(dict(sorted(self.published.items())))}", flush=True)
 
 
 def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None) -> int:
