@@ -317,7 +317,8 @@ def test_a_cut_off_file_is_read_up_to_its_last_complete_chunk(tmp_path: Path) ->
     third = chunk_ends[1]  # the third chunk record starts here, its message index follows it
     assert whole[third] == 0x06
     third_end = third + 9 + struct.unpack("<Q", whole[third + 1:third + 9])[0]
-    for cut in range(third + 1, chunk_ends[2], 7):
+    cuts = [*range(third + 1, chunk_ends[2], 7), third_end, chunk_ends[2]]  # and at boundaries
+    for cut in cuts:
         damaged = tmp_path / f"cut_{cut}.mcap"
         damaged.write_bytes(whole[:cut])
         with BagReader(damaged) as reader:

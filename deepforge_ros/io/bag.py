@@ -776,11 +776,12 @@ class _McapFile:
 
     def _scan(self) -> None:
         """Walk the records from the header on; stop at the data section's end, the footer, or
-        the first record that does not fit in the file (a write cut off by a kill)."""
+        the first record that does not fit in the file (a write cut off by a kill). A file that
+        ends without a footer, even between two records, was cut off too."""
         offset = 17 + _RECORD_HEAD.unpack(self._read_at(8, 9))[1]
         while True:
             if offset + 9 > self.size:
-                self.truncated = offset != self.size
+                self.truncated = True
                 break
             opcode, length = _RECORD_HEAD.unpack(self._read_at(offset, 9))
             end = offset + 9 + length
