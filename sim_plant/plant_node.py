@@ -40,6 +40,7 @@ from deepforge_ros.nodes.common import (
     one_of,
     qos_profile,
     run_node,
+    usage,
 )
 
 NS = 1_000_000_000
@@ -346,7 +347,8 @@ def _three(value: float) -> tuple[float, float, float]:
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(PlantNode, args)
+    help_text = usage("plant_node", topics.PLANT_NODE, PARAMS, __doc__ or "")
+    return run_node(PlantNode, args, help_text)
 
 
 if __name__ == "__main__":

@@ -123,6 +123,21 @@ def test_soft_sensor_fields_agree_with_the_ground_truth(report: run_report.Cycle
             assert error[channel] < limit, (k, layout.CHANNELS[channel], error[channel])
 
 
+def test_replay_rerun_reproduces_the_recorded_decisions(bag_32fc1: Path) -> None:
+    import json
+    import subprocess
+
+    result = subprocess.run(["deepforge", "replay", str(bag_32fc1), "--rerun", "--json"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    diff = json.loads(result.stdout)
+    press = diff["presses"][f"/{NAMESPACE}"]
+    assert diff["identical"] and len(press["decisions"]) == 3
+    assert all(d["same"] and d["recorded"] == d["rerun"] for d in press["decisions"])
+    assert press["contours"]["compared"] == 3 and press["contours"]["max_abs_diff_c"] < 1e-3
+    assert press["fields"]["compared"] == 3 and press["fields"]["max_abs_diff"] < 1e-3
+
+
 def test_a_16uc1_camera_feed_gives_the_same_decisions(
         report: run_report.CycleReport, tmp_path: Path) -> None:
     bag = run_graph(tmp_path, "16UC1")

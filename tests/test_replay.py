@@ -166,4 +166,5 @@ def test_replay_errors_are_one_line(tmp_path: Path) -> None:
     rate = replay(str(tmp_path / "bag"), "--rate", "0")
     assert rate.returncode == 2 and "--rate" in rate.stderr
     rerun = replay(str(tmp_path / "bag"), "--rerun")
-    assert rerun.returncode == 2 and "not implemented yet" in rerun.stderr
+    # a bag without any decision cannot reproduce one: not "identical", exit status 1
+    assert rerun.returncode == 1 and "DIFFERENT" in rerun.stdout, rerun.stdout + rerun.stderr

@@ -16,8 +16,9 @@ timeline. ``--no-clock`` publishes no ``/clock`` at all.
 to the namespace NS; ``/clock``, ``/diagnostics`` and topics outside the contract keep their
 names.
 
-``--rerun`` (offline re-run of the soft sensor and MPC with a diff of decisions) is a hook,
-``rerun_decisions``, not implemented yet.
+``--rerun`` re-runs the soft sensor and the MPC offline on the recorded IR frames and events
+(the nodes' own logic, ``deepforge_ros.graph.rerun``) and diffs the contours, fields and
+commands against the recorded ones: identical for the same checkpoint and settings.
 """
 
 from __future__ import annotations
@@ -61,7 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"(default {DEFAULT_WAIT_FOR_SUBSCRIBERS_S:g}; 0 = start at once)")
     parser.add_argument("--rerun", action="store_true",
                         help="re-run the soft sensor and MPC offline on the recorded inputs and "
-                        "diff their decisions (not implemented yet)")
+                        "diff their decisions (exit status 1 if any differs)")
+    parser.add_argument("--checkpoint", default="",
+                        help="--rerun: soft sensor checkpoint (default: the shipped model)")
+    parser.add_argument("--raw-scale", type=float, default=10.0,
+                        help="--rerun: counts per kelvin of 16UC1/mono16 frames")
+    parser.add_argument("--raw-offset", type=float, default=1000.0,
+                        help="--rerun: count that reads 0 C in 16UC1/mono16 frames")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -263,12 +270,37 @@ def recorded_inputs(reader: BagReader, names: Iterable[str] = RERUN_TOPICS
 
 
 def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, Any]:
-    """Hook for ``deepforge replay --rerun``: re-run the soft sensor and the MPC offline on the
-    recorded inputs (``recorded_inputs``: IR frames and press events in, in log-time order) and
-    return a diff of their decisions against the recorded contours, fields and wait-time
-    commands (a JSON-able dict; ``run`` prints it). Not implemented yet."""
-    raise NotImplementedError("deepforge replay --rerun is not implemented yet "
-                              "(deepforge_ros.commands.replay.rerun_decisions)")
+    """``deepforge replay --rerun``: re-run the soft sensor and the MPC offline on the recorded
+    inputs (``recorded_inputs``: IR frames and press events, in log-time order) through the
+    nodes' own logic (``deepforge_ros.graph.rerun``) and diff contours, fields and wait-time
+    commands against the recorded ones."""
+    from deepforge_ros.graph.rerun import RerunSettings, rerun
+    from deepforge_ros.io.run_report import split_topic
+    from deepforge_ros.model.inference import SoftSensor
+
+    sensor = SoftSensor.load(args.checkpoint or None)
+    settings = RerunSettings(raw_scale=args.raw_scale, raw_offset=args.raw_offset)
+    stream = ((*split_topic(message.topic), decoded, message.log_time_ns)
+              for message, decoded in recorded_inputs(reader))
+    result = rerun(stream, sensor, settings)
+    result["bag"] = str(reader.path)
+    return result
+
+
+def format_rerun(result: dict[str, Any]) -> str:
+    """The diff as a table: one line per decision."""
+    lines = [f"re-run of {result['bag']} with model {result['model_id']}: "
+             f"{'identical' if result['identical'] else 'DIFFERENT'}"]
+    for namespace, press in result["presses"].items():
+        lines.append(f"press {namespace}: contours max diff "
+                     f"{press['contours']['max_abs_diff_c']:.3g} C "
+                     f"({press['contours']['compared']} compared), fields max diff "
+                     f"{press['fields']['max_abs_diff']:.3g} ({press['fields']['compared']})")
+        for d in press["decisions"]:
+            mark = "" if d["same"] else "  <- differs"
+            lines.append(f"  {d['workpiece_id']} wait {d['stroke_index']}: recorded "
+                         f"{d['recorded']} rerun {d['rerun']}{mark}")
+    return "\n".join(lines)
 
 
 # --- the command ------------------------------------------------------------------------------
@@ -302,11 +334,12 @@ def run(args: argparse.Namespace) -> int:
         if args.rerun:
             try:
                 result = rerun_decisions(reader, args)
-            except NotImplementedError as error:
+            except (LookupError, RuntimeError, ValueError) as error:
                 print(f"deepforge replay: {error}", file=sys.stderr)
                 return 2
-            print(json.dumps(result, indent=2, default=str))
-            return 0
+            print(json.dumps(result, indent=2, default=str) if args.json
+                  else format_rerun(result))
+            return 0 if result["identical"] else 1
         try:
             plan = select_topics(reader.summary, args.topics, args.namespace,
                                  clock=not args.no_clock)

@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import secrets
 import sys
 import time
 from collections.abc import Iterator
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +36,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up (and stop everything) after this many seconds")
     parser.add_argument("--no-plot", action="store_true", help="skip the summary PNG")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-
-
-def new_run_id() -> str:
-    return f"{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}-{secrets.token_hex(2)}"
 
 
 def parse_param(text: str) -> tuple[str, str, Any]:
@@ -91,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"deepforge run: {error}", file=sys.stderr)
         return 2
+    from deepforge_ros.io.bag import new_run_id
+
     run_id = new_run_id()
     bag_dir = Path(args.bags).resolve() / run_id
     overrides["recorder"]["output_dir"] = str(bag_dir)

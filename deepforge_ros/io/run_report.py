@@ -9,7 +9,6 @@ delivery, all timed by one clock in one process.
 
 from __future__ import annotations
 
-import importlib
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -24,12 +23,6 @@ from deepforge_ros.graph.data import Command, Event, Fields, Phase, Source
 from deepforge_ros.spec import PartSpec, load_spec
 
 NS = 1_000_000_000
-
-
-def message_class(type_name: str) -> Any:
-    """The Python class of ``pkg/msg/Type`` (what rosidl_runtime_py's get_message does)."""
-    package, _, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
 def split_topic(name: str) -> tuple[str, str]:
@@ -108,6 +101,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]]) -> dict[str, Press
     """Group a run's messages (topic, type, cdr, log time ns) by press and cycle."""
     from rclpy.serialization import deserialize_message
 
+    from deepforge_ros.io.msg_types import message_class
     from deepforge_ros.nodes import convert
 
     presses: dict[str, PressReport] = {}

@@ -212,9 +212,31 @@ class DeepForgeNode(Node):
         print(f"published {json.dumps(dict(sorted(self.published.items())))}", flush=True)
 
 
-def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None) -> int:
+def usage(executable: str, node_name: str, params: Sequence[Param], summary: str) -> str:
+    """``--help`` of a node executable: how to run it and its parameters with their defaults."""
+    defaults = node_defaults(node_name)
+    lines = [f"usage: {executable} [--help] [--ros-args [-r __ns:=/NAMESPACE] "
+             "[-p NAME:=VALUE ...] [--params-file FILE]]", "", summary.strip(), "",
+             f"parameters (node {node_name}; defaults from {DEFAULTS_FILE.name}):"]
+    lines += [f"  {p.name} (default {defaults.get(p.name)!r}): {p.description}" for p in params]
+    return "\n".join(lines)
+
+
+def wants_help(args: Sequence[str] | None) -> bool:
+    """``-h`` / ``--help`` before any ``--ros-args``."""
+    argv = list(sys.argv if args is None else args)
+    ours = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    return "-h" in ours or "--help" in ours
+
+
+def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None,
+             help_text: str = "") -> int:
     """The Jazzy idiom: init, spin until Ctrl-C / SIGTERM / external shutdown, then clean up.
-    A refused parameter or a failed start is printed as one clear line and exits non-zero."""
+    ``--help`` prints ``help_text``. A refused parameter or a failed start is printed as one
+    clear line and exits non-zero."""
+    if help_text and wants_help(args):
+        print(help_text)
+        return 0
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: DeepForgeNode | None = None
     try:

@@ -20,7 +20,7 @@ from deepforge_ros.graph.data import Command
 from deepforge_ros.graph.decider import Decider
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.nodes import convert
-from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node
+from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node, usage
 from deepforge_ros.spec import DEFAULT_SPEC_FILE, load_spec
 
 PARAMS = (
@@ -156,7 +156,8 @@ class MPCNode(DeepForgeNode):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(MPCNode, args)
+    help_text = usage("mpc_node", topics.MPC_NODE, PARAMS, __doc__ or "")
+    return run_node(MPCNode, args, help_text)
 
 
 if __name__ == "__main__":

@@ -38,10 +38,10 @@ from deepforge_ros.nodes.common import (
     DeepForgeNode,
     Param,
     ParameterError,
-    node_defaults,
     one_of,
     qos_profile,
     run_node,
+    usage,
 )
 
 # Deeper receive queues than the contract's: depth does not affect matching, and a burst (a
@@ -199,26 +199,9 @@ class RecorderNode(DeepForgeNode):
               f"{self._summary.size_bytes} bytes)", flush=True)
 
 
-def usage() -> str:
-    """``--help``: how to run the node and its parameters with their shipped defaults."""
-    defaults = node_defaults(topics.RECORDER_NODE)
-    lines = ["usage: recorder_node [--help] [--ros-args -p NAME:=VALUE ... "
-             "[-r __ns:=/NAMESPACE] [--params-file FILE]]", "",
-             "Records every topic of the DeepForge graph (raw CDR) into a rosbag2-compatible "
-             "MCAP bag;", "SIGINT or SIGTERM finalizes it.", "", "parameters:"]
-    for param in PARAMS:
-        lines.append(f"  {param.name} (default {defaults.get(param.name)!r}): "
-                     f"{param.description}")
-    return "\n".join(lines)
-
-
 def main(args: list[str] | None = None) -> int:
-    argv = list(sys.argv if args is None else args)
-    ours = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
-    if "-h" in ours or "--help" in ours:
-        print(usage())
-        return 0
-    return run_node(RecorderNode, args)
+    return run_node(RecorderNode, args, usage("recorder_node", topics.RECORDER_NODE, PARAMS,
+                                                __doc__ or ""))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,16 @@ from deepforge_ros.ir import ContourExtractionSettings
 from deepforge_ros.ir.image import ENCODINGS, ImageDecodeError, decode_temperature_image
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.nodes import convert
-from deepforge_ros.nodes.common import ERROR, OK, STALE, WARN, DeepForgeNode, Param, run_node
+from deepforge_ros.nodes.common import (
+    ERROR,
+    OK,
+    STALE,
+    WARN,
+    DeepForgeNode,
+    Param,
+    run_node,
+    usage,
+)
 
 FRAME_TEMPERATURE_RANGE_C = (-60.0, 2000.0)  # beyond any thermal camera's calibrated span
 
@@ -192,7 +201,8 @@ class SoftSensorNode(DeepForgeNode):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(SoftSensorNode, args)
+    help_text = usage("soft_sensor_node", topics.SOFT_SENSOR_NODE, PARAMS, __doc__ or "")
+    return run_node(SoftSensorNode, args, help_text)
 
 
 if __name__ == "__main__":
