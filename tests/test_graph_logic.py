@@ -224,10 +224,11 @@ def test_estimator_predicts_each_wait_end_with_the_network(sensor: SoftSensor,
     np.testing.assert_allclose(fields.data, sensor.predict(c, r)[0], rtol=1e-6)
     assert fields.model_id == sensor.model_id and fields.stamp_ns == events[3].stamp_ns
     # y2 needs s1, which never came: no prediction, a warning instead.
-    for event in events[4:7]:
-        est.on_event(event, now=10.0)
-    est.poll(now=20.0)
-    assert not est.contours[WP][1].valid
+    est.on_event(events[4], now=10.0)
+    [lost] = est.poll(now=20.0)  # the grace period is over
+    assert not lost.valid and est.contours[WP][1] is lost
+    for event in events[5:7]:
+        est.on_event(event, now=20.0)
     assert any("not predicted" in w for w in est.drain_warnings())
 
 
