@@ -126,7 +126,7 @@ def check_contours(contours: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
     raise ValueError(f"contours_c[{b}, 2] (s_(k-1), the latest contour) is absent")
 
 
-_SCALAR_ROWS = 4  # up to this batch size the row rule runs on Python floats (12 us -> 2 us)
+_SCALAR_ROWS = 16  # up to this batch size the row rule runs on Python floats (1 row: 13 -> 2 us)
 
 
 def _row_flags_scalar(rows: npt.NDArray[np.float32]
