@@ -20,11 +20,12 @@ setup(
     packages=find_packages(
         include=["deepforge_ros", "deepforge_ros.*", "sim_plant", "sim_plant.*"]
     ),
-    package_data={PACKAGE: ["config/*.yaml", "models/*.pt", "models/*.md"]},
+    package_data={PACKAGE: ["config/*.yaml", "config/*.xml", "models/*.pt", "models/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("deepforge_ros/config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("deepforge_ros/config/*.yaml")
+         + glob("deepforge_ros/config/*.xml")),
         (f"share/{PACKAGE}/launch", glob("deepforge_ros/launch/*.launch.py")),
         (f"share/{PACKAGE}/models", glob("deepforge_ros/models/*")),
     ],

@@ -6,6 +6,11 @@ Every node is started as ``<prefix>/lib/deepforge_ros/<name>_node --ros-args -r 
 --params-file config/deepforge.yaml --params-file <run overrides>``, with its output in a log
 file, on an isolated domain. Stopping sends SIGINT (the ROS shutdown path), then SIGTERM, then
 SIGKILL, so no process outlives the graph.
+
+A ``wrapper`` prefixes every command line, e.g. ``["ip", "netns", "exec", "cell"]`` to run the
+nodes of one host in a network namespace (tests/test_two_hosts.py). The wrapper must ``exec``
+the node in place (``ip netns exec`` does), so the process, its group and its signals stay the
+node's own.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -76,8 +81,8 @@ class NodeGraph:
 
     def __init__(self, log_dir: Path, env: dict[str, str], namespace: str = "press1",
                  overrides: dict[str, dict[str, Any]] | None = None,
-                 remaps: dict[str, list[str]] | None = None, private_clock: bool = False
-                 ) -> None:
+                 remaps: dict[str, list[str]] | None = None, private_clock: bool = False,
+                 wrapper: Sequence[str] = ()) -> None:
         self.log_dir = Path(log_dir)
         self.env = dict(env)
         self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else "/"
@@ -85,12 +90,14 @@ class NodeGraph:
         self.remaps = remaps or {}
         # Several presses in one domain: each press's sim time on <ns>/clock, not /clock.
         self.private_clock = private_clock
+        # Prefix of every command line (e.g. ip netns exec NS): the nodes of another "host".
+        self.wrapper = list(wrapper)
         self.params_file = write_overrides(self.log_dir / "params.yaml", self.overrides)
         self.processes: dict[str, NodeProcess] = {}
         self._starts: dict[str, int] = {}
 
     def command(self, node: str) -> list[str]:
-        cmd = [str(executable(NODE_EXECUTABLES[node])), "--ros-args", "-r",
+        cmd = [*self.wrapper, str(executable(NODE_EXECUTABLES[node])), "--ros-args", "-r",
                f"__ns:={self.namespace}", "--params-file", str(DEFAULT_PARAMS),
                "--params-file", str(self.params_file)]
         if self.private_clock:

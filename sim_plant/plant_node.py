@@ -98,7 +98,8 @@ class PlantNode(DeepForgeNode):
         self.stroke_start_wall = 0.0
         self.answered: set[tuple[str, int]] = set()
         self.latencies_ms: list[float] = []
-        self.counts = {"cycles": 0, "commands": 0, "rejected": 0, "defaults": 0}
+        self.counts = {"cycles": 0, "commands": 0, "rejected": 0, "defaults": 0,
+                       "waits_without_command": 0}
         self.last_rejection = ""
         self.stop = threading.Event()
         self.done = threading.Event()
@@ -310,10 +311,14 @@ class PlantNode(DeepForgeNode):
             with self.lock:
                 applied = self.gate.wait
                 self.wait_start_ns = None
+                commanded = (workpiece, k) in self.answered
             assert applied is not None
             is_default = applied.is_default
             self.counts["defaults"] += is_default
             detail = f"from {applied.source}"
+            if not commanded:  # a silent controller or a cut link: say so, in the record too
+                detail += f"; no command for wait {k} arrived"
+                self._no_command(workpiece, k, applied.wait_time_s, detail)
             self.plant.wait(state, applied.wait_time_s)
             self._truth(workpiece, k, state)
             self._event(workpiece, k, Phase.WAIT_END, scenario, applied.wait_time_s, is_default,
@@ -329,8 +334,15 @@ class PlantNode(DeepForgeNode):
                 "command_latency_max_ms": f"{lat.max():.2f}" if lat.size else "nan",
                 "last_rejection": self.last_rejection}
 
+    def _no_command(self, workpiece: str, k: int, wait_s: float, detail: str) -> None:
+        self.counts["waits_without_command"] += 1
+        text = f"{workpiece} wait {k} ran {wait_s:g} s {detail}"
+        self.get_logger().warning(text)
+        self.diagnose(WARN, text, self._values(), "commands")
+
     def on_diagnostics(self) -> None:
-        level = WARN if self.counts["rejected"] or self.counts["defaults"] else OK
+        level = (WARN if self.counts["rejected"] or self.counts["defaults"]
+                 or self.counts["waits_without_command"] else OK)
         self.diagnose(level, "cycles done" if self.done.is_set() else "running",
                       self._values())
 
