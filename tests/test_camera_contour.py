@@ -507,12 +507,25 @@ def test_observable_contour_of_a_noisy_predicted_state_is_defined() -> None:
 # surfaces (``surface_polyline`` of s0..s3 of seeded plant cycles across the Table 1 space) and
 # the synthetic test parts, with seeded noise and dead pixels, so the file stays small and the
 # test does not depend on later plant recalibrations. A fingerprint of every frame guards
-# against a changed camera. Regenerate (only with an extractor known to be right):
+# against a changed camera.
+#
+# Numerical noise: on a few frames (barrels at s3) the silhouette fit itself is chaotic. Its
+# Levenberg-Marquardt path crosses kinks of the envelope and stops where the step bound
+# collapses, so rounding-level changes (1e-12 of a px in the measured edges) move the contour by
+# up to several K there. The reference stores, per frame, how far the contour moved under such
+# perturbations when it was made (``rounding_spread_k``, 24 runs); the tolerance is 0.05 K plus
+# twice that spread (24 runs see most, not all, of the outcomes), so it is 0.05 K on every frame
+# where the extractor is numerically stable (all but 4 of 93).
+#
+# Regenerate (only with an extractor known to be right, as it defines "right"):
 # `python -m tests.test_camera_contour --write-reference`.
 
 REFERENCE = Path(__file__).with_name("data") / "contour_reference.npz"
 REFERENCE_CONTOUR_TOLERANCE_K = 0.05
 REFERENCE_GEOMETRY_TOLERANCE_PX = 0.01
+REFERENCE_PERTURBED_RUNS = 24  # per frame, to measure the extractor's own rounding spread
+REFERENCE_SPREAD_FACTOR = 2.0  # the tolerance's allowance for that spread
+REFERENCE_EDGE_PERTURBATION = 1e-12  # relative, on the measured silhouette edges
 REFERENCE_STRATEGIES = (
     Strategy(1200.0, 10.0, (0.1,) * 3, (10.0,) * 3),
     Strategy(1180.0, 10.0, (0.1,) * 3, (30.0, 10.0, 10.0)),
@@ -591,19 +604,48 @@ def _fingerprint(img: npt.NDArray[np.float32]) -> FloatArray:
     return np.array([finite.size, finite.sum(), np.sum(finite**2), np.sum(finite > 500.0)])
 
 
+def _perturbed_extraction(
+    img: npt.NDArray[np.float32], settings: ContourExtractionSettings, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """Contour and geometry with the measured silhouette edges perturbed at rounding level
+    (``REFERENCE_EDGE_PERTURBATION``): what numerical noise alone can do to the result."""
+    from deepforge_ros.ir import contour as module
+
+    measured = module._silhouette
+
+    def perturbed(*args: Any) -> tuple[FloatArray, ...]:
+        return tuple(e * (1.0 + REFERENCE_EDGE_PERTURBATION * rng.standard_normal(e.shape))
+                     for e in measured(*args))
+
+    module._silhouette = perturbed  # type: ignore[assignment]
+    try:
+        contour, quality = extract_contour(img, settings)
+    finally:
+        module._silhouette = measured
+    return contour, np.array([getattr(quality, name) for name in _GEOMETRY_FIELDS])
+
+
 def write_contour_reference(path: Path = REFERENCE) -> None:
-    """Extract every reference frame with the current extractor and store the results."""
+    """Extract every reference frame with the current extractor and store the results, with
+    the spread of ``REFERENCE_PERTURBED_RUNS`` extractions under rounding-level perturbations
+    (several minutes)."""
     plant = _plant_surfaces()
     surfaces = [*plant, CYLINDER.surface(), BARREL.surface()]
     frames = _reference_frames(len(plant))
-    contours, geometry, ok, prints = [], [], [], []
+    contours, geometry, ok, prints, spread_k, spread_px = [], [], [], [], [], []
+    rng = np.random.default_rng(2024)
     for i, variant, seed in frames:
         img, settings = _reference_frame(surfaces[i], variant, seed)
         contour, quality = extract_contour(img, settings)
+        geo = np.array([getattr(quality, name) for name in _GEOMETRY_FIELDS])
+        runs = [_perturbed_extraction(img, settings, rng)
+                for _ in range(REFERENCE_PERTURBED_RUNS)]
         contours.append(contour)
-        geometry.append([getattr(quality, name) for name in _GEOMETRY_FIELDS])
+        geometry.append(geo)
         ok.append(quality.ok)
         prints.append(_fingerprint(img))
+        spread_k.append(max(float(np.max(np.abs(c - contour))) for c, _ in runs))
+        spread_px.append(max(float(np.max(np.abs(g - geo))) for _, g in runs))
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(
         path, plant_surfaces=np.array(plant),
@@ -611,18 +653,22 @@ def write_contour_reference(path: Path = REFERENCE) -> None:
         frame_variant=np.array([f[1] for f in frames]),
         frame_seed=np.array([f[2] for f in frames]), contours=np.array(contours),
         geometry=np.array(geometry), ok=np.array(ok), fingerprints=np.array(prints),
-        geometry_fields=np.array(_GEOMETRY_FIELDS))
+        geometry_fields=np.array(_GEOMETRY_FIELDS), rounding_spread_k=np.array(spread_k),
+        rounding_spread_px=np.array(spread_px))
 
 
 def test_extraction_reproduces_the_reference_contours() -> None:
     """Every reference frame (s0..s3 of six plant cycles across Table 1, clean and noisy, with
     dead pixels, a warm die in view, an off-centre axis, 40 deg elevation, 1.5 px/mm, no blur,
     T^4 radiometry; the synthetic parts) gives the stored contour to 0.05 K and geometry to
-    0.01 px: a faster extractor must not change the results beyond numerical noise."""
+    0.01 px, plus twice the frame's own rounding spread (0 on all but a few s3 barrels): a
+    faster extractor must not change the results beyond numerical noise."""
     ref = np.load(REFERENCE)
     assert tuple(ref["geometry_fields"]) == _GEOMETRY_FIELDS
     surfaces = [*(tuple(s) for s in ref["plant_surfaces"]), CYLINDER.surface(), BARREL.surface()]
-    worst_k, worst_px = 0.0, 0.0
+    stable = ref["rounding_spread_k"] < 1e-3
+    assert stable.mean() > 0.9  # the chaotic frames are the exception
+    worst_stable_k, worst_px = 0.0, 0.0
     for j, (i, variant, seed) in enumerate(zip(ref["frame_surface"], ref["frame_variant"],
                                                ref["frame_seed"], strict=True)):
         img, settings = _reference_frame(surfaces[i], str(variant), int(seed))
@@ -632,16 +678,22 @@ def test_extraction_reproduces_the_reference_contours() -> None:
                     "made: the camera changed, so the stored contours no longer apply")
         contour, quality = extract_contour(img, settings)
         geometry = np.array([getattr(quality, name) for name in _GEOMETRY_FIELDS])
-        np.testing.assert_allclose(contour, ref["contours"][j], rtol=0.0,
-                                   atol=REFERENCE_CONTOUR_TOLERANCE_K,
-                                   err_msg=f"frame {j} ({variant}, surface {i})")
-        np.testing.assert_allclose(geometry, ref["geometry"][j], rtol=0.0,
-                                   atol=REFERENCE_GEOMETRY_TOLERANCE_PX,
-                                   err_msg=f"frame {j} ({variant}, surface {i})")
-        assert quality.ok == ref["ok"][j], f"frame {j} ({variant}, surface {i})"
-        worst_k = max(worst_k, float(np.max(np.abs(contour - ref["contours"][j]))))
-        worst_px = max(worst_px, float(np.max(np.abs(geometry - ref["geometry"][j]))))
-    print(f"largest difference from the reference: {worst_k:.2e} K, {worst_px:.2e} px")
+        what = f"frame {j} ({variant}, surface {i})"
+        np.testing.assert_allclose(
+            contour, ref["contours"][j], rtol=0.0,
+            atol=REFERENCE_CONTOUR_TOLERANCE_K
+            + REFERENCE_SPREAD_FACTOR * ref["rounding_spread_k"][j], err_msg=what)
+        np.testing.assert_allclose(
+            geometry, ref["geometry"][j], rtol=0.0,
+            atol=REFERENCE_GEOMETRY_TOLERANCE_PX
+            + REFERENCE_SPREAD_FACTOR * ref["rounding_spread_px"][j], err_msg=what)
+        assert quality.ok == ref["ok"][j], what
+        if stable[j]:
+            worst_stable_k = max(worst_stable_k,
+                                 float(np.max(np.abs(contour - ref["contours"][j]))))
+            worst_px = max(worst_px, float(np.max(np.abs(geometry - ref["geometry"][j]))))
+    print(f"{int(stable.sum())} numerically stable frames: largest difference from the "
+          f"reference {worst_stable_k:.2e} K, {worst_px:.2e} px")
 
 
 if __name__ == "__main__" and "--write-reference" in sys.argv:

@@ -35,7 +35,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
-from scipy import interpolate, ndimage, optimize
+from scipy import interpolate, linalg, ndimage
 
 from deepforge_ros.layout import N_COLS, N_CONTOUR, N_ROWS
 
@@ -481,29 +481,46 @@ def _fit_apex(d: FloatArray, y: FloatArray, sin_el: float, frac: float, r_guess:
     return apex, r_est
 
 
-def _cap_edges(
-    yc: FloatArray, radius: FloatArray, d: FloatArray, side: float, se: float
-) -> tuple[FloatArray, IntArray]:
-    """Silhouette above (side = +1) or below (-1) the columns at offsets d from the axis, of
-    slices with centres Y = yc and radii R: the extreme of yc +- sin sqrt(R^2 - d^2) over the
-    slices wider than |d|. Returns (the edge, NaN where no slice is that wide; the slice)."""
-    q2 = radius[None, :] ** 2 - d[:, None] ** 2
-    y = side * yc[None, :] + se * np.sqrt(np.maximum(q2, 0.0))
-    y = np.where(q2 >= 0.0, y, -np.inf)
-    k = np.argmax(y, axis=1)
-    edge = side * y[np.arange(d.size), k]
-    return np.where(np.isfinite(edge), edge, np.nan), k
+def _spline_pieces(knots: FloatArray) -> FloatArray:
+    """Per knot interval of a cubic B-spline, the 4 basis functions that are non-zero there, as
+    cubics in s = (y - t_mu) / (t_mu+1 - t_mu): (n_intervals, 4 functions, 4 powers); interval
+    mu = 3, 4, ... carries functions mu - 3 .. mu. Sampled at 4 interior points of each interval
+    (one scipy call for all) and solved for the cubics: exact, and well conditioned for s in
+    [0, 1]. Evaluating these pieces is much cheaper than a BSpline call per residual."""
+    n_coef = knots.size - 4
+    mu = np.arange(3, n_coef)
+    s = np.array([0.125, 0.375, 0.625, 0.875])
+    y = knots[mu, None] + (knots[mu + 1] - knots[mu])[:, None] * s[None, :]
+    design = interpolate.BSpline(knots, np.eye(n_coef), 3)(y.ravel()).reshape(mu.size, 4, n_coef)
+    functions = (mu[:, None] - 3 + np.arange(4))[:, None, :]  # (interval, 1, function)
+    values = np.take_along_axis(design, functions, axis=2)  # (interval, point, function)
+    vander = s[:, None] ** np.arange(4)[None, :]  # (point, power)
+    return np.asarray(np.linalg.solve(vander[None], values).transpose(0, 2, 1))
 
 
-def _side_edges(
-    yc: FloatArray, radius: FloatArray, y: FloatArray, se: float
-) -> tuple[FloatArray, IntArray]:
-    """Half-width of the silhouette at rows Y (of the widest slice ellipse there; 0 if none)
-    and the slice that makes it."""
-    u = (y[:, None] - yc[None, :]) / (se * radius[None, :])
-    w = radius[None, :] * np.sqrt(np.maximum(1.0 - u**2, 0.0))
-    k = np.argmax(w, axis=1)
-    return w[np.arange(y.size), k], k
+def _horner(c: FloatArray, s: FloatArray) -> FloatArray:
+    """Cubics with coefficients c[..., power] at s (broadcast against c[..., 0])."""
+    return ((c[..., 3] * s + c[..., 2]) * s + c[..., 1]) * s + c[..., 0]
+
+
+def _horner_slope(c: FloatArray, s: FloatArray) -> FloatArray:
+    """Derivatives in s of the cubics ``_horner`` evaluates."""
+    return (3.0 * c[..., 3] * s + 2.0 * c[..., 2]) * s + c[..., 1]
+
+
+@dataclass(frozen=True)
+class _ModelState:
+    """The silhouette model evaluated at one parameter vector: its residuals and what the normal
+    equations need there (``_SilhouetteModel.evaluate``)."""
+
+    p: FloatArray
+    residuals: FloatArray
+    data_slice: IntArray  # the slice that makes each data residual (rows, top, bottom columns)
+    dyc_factor: FloatArray  # per data residual: d(residual) = b dyc/dp + a dR/dp; b
+    dr_factor: FloatArray  # and a
+    slope: FloatArray  # dR/dY of every slice
+    interval: IntArray  # spline knot interval of every slice
+    s: FloatArray  # and its position there, in [0, 1]
 
 
 class _SilhouetteModel:
@@ -520,6 +537,19 @@ class _SilhouetteModel:
     envelope theorem gives the Jacobian (only the slice that makes an edge moves it).
     Penalties: smoothness, and slopes steeper than the view (|R' tan| > _MAX_TILT), which
     the silhouette cannot see and which would otherwise let a face hide inside it.
+
+    How it is computed (the fit is most of an extraction's time; all exact, so the residuals
+    are those of a dense formulation up to rounding):
+    * The spline is evaluated from per-interval cubics (``_spline_pieces``), not by a BSpline
+      call per evaluation.
+    * Widest slice per row: the maximum of w^2 = R^2 - ((Y - yc) / sin)^2, which orders the
+      slices like the half-width w and needs no square root per slice.
+    * Highest (lowest) slice per column: a slice is lower than any slice above (below) it that
+      is at least as wide, at every column, so only the slices wider than all those above
+      (below) them are searched: about half the slices on a barrel, a few on a cylinder.
+    * Every data row of the Jacobian has 6 non-zeros (v0, the top face and the 4 spline
+      coefficients of its slice), so the Jacobian is never formed: ``normal_equations``
+      accumulates J^T J and J^T r from them for ``_levenberg_marquardt``.
     """
 
     def __init__(self, y_rows: FloatArray, w_rows: FloatArray, d_top: FloatArray,
@@ -527,8 +557,9 @@ class _SilhouetteModel:
                  se: float, y_range: tuple[float, float]) -> None:
         self.se = se
         self.y_rows, self.w_rows = y_rows, w_rows
-        self.caps = ((d_top, y_top, 1.0), (d_bottom, y_bottom, -1.0))
+        self.caps = ((d_top**2, y_top, 1.0), (d_bottom**2, y_bottom, -1.0))
         self.xi = np.linspace(0.0, 1.0, _PROFILE_SLICES)
+        self.dyc_dp = np.stack([1.0 - self.xi, self.xi], axis=1)  # slice centre by (v0, y_top)
         lo, hi = y_range
         # dense knots near the first guesses of the faces, where barrels turn sharply
         m = _KNOT_MARGIN_PX
@@ -538,60 +569,311 @@ class _SilhouetteModel:
         middle = np.linspace(lo + 2.0 * m, hi - 2.0 * m, n_span + 1)
         inner = np.unique(np.concatenate([ends, middle, [lo, hi]]))
         inner = inner[(inner >= lo) & (inner <= hi)]
-        self.knots = np.concatenate([np.full(3, lo), inner, np.full(3, hi)])
-        self.n_coef = self.knots.size - 4
-        self.spline = interpolate.BSpline(self.knots, np.eye(self.n_coef), 3)  # all the basis
-        self.spline_slope = self.spline.derivative()
+        knots = np.concatenate([np.full(3, lo), inner, np.full(3, hi)])
+        self.n_coef = knots.size - 4
+        self.pieces = _spline_pieces(knots)  # (interval, function, power)
+        self.breaks = knots[4:self.n_coef]  # between the intervals
+        self.starts = knots[3:self.n_coef]
+        self.inv_width = 1.0 / (knots[4:self.n_coef + 1] - self.starts)
+        self.windows = np.arange(inner.size - 1)[:, None] + np.arange(4)  # coefficients
         self.y_range = (lo, hi)
+        self.n_data = y_rows.size + d_top.size + d_bottom.size
+        self._state: _ModelState | None = None
         self.set_smoothing(_SMOOTHING_STAGES_PX[-1])
 
     def set_smoothing(self, weight_px: float) -> None:
+        """The smoothness penalty: weight times the coefficients' second differences."""
+        self.smoothing = weight_px
         eye = np.eye(self.n_coef)
-        self.diff2 = weight_px * (eye[2:] - 2.0 * eye[1:-1] + eye[:-2])
+        diff2 = weight_px * (eye[2:] - 2.0 * eye[1:-1] + eye[:-2])
+        self.smoothing_normal = diff2.T @ diff2  # its constant block of J^T J
+        self._state = None
 
-    def slices(
-        self, p: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, tuple[FloatArray, FloatArray]]:
-        """Centres Y, radii R and dR/dY of the slices, and the spline basis and its slope
-        (n_slices, n_coef) there."""
+    def _locate(self, p: FloatArray) -> tuple[FloatArray, IntArray, FloatArray]:
+        """Centres Y of the slices, their spline intervals and positions s in them."""
         yc = p[0] + self.xi * (p[1] - p[0])
-        y = np.clip(yc, *self.y_range)
-        basis = np.asarray(self.spline(y), dtype=np.float64)
-        deriv = np.asarray(self.spline_slope(y), dtype=np.float64)
+        y = np.minimum(np.maximum(yc, self.y_range[0]), self.y_range[1])
+        interval = np.searchsorted(self.breaks, y, side="right")
+        return yc, interval, (y - self.starts[interval]) * self.inv_width[interval]
+
+    def slices(self, p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Centres Y, radii R and slopes dR/dY of the slices."""
+        yc, interval, s = self._locate(p)
+        return (yc, *self._radius(p, interval, s))
+
+    def _radius(self, p: FloatArray, interval: IntArray,
+                s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        cubic = np.einsum("ijp,ij->ip", self.pieces, p[2:][self.windows])[interval]
+        return (np.maximum(_horner(cubic, s), 1e-6),
+                _horner_slope(cubic, s) * self.inv_width[interval])
+
+    def evaluate(self, p: FloatArray) -> _ModelState:
+        """Residuals at p and what the normal equations need there. Kept for the next call:
+        the solver asks for the normal equations where it last evaluated the residuals."""
+        if self._state is not None and np.array_equal(self._state.p, p):
+            return self._state
+        se = self.se
+        yc, interval, s = self._locate(p)
+        radius, slope = self._radius(p, interval, s)
+        r2 = radius * radius
+        # Rows: the widest slice; none reaches the row: width 0, slice 0.
+        y = self.y_rows
+        w2 = y[:, None] - yc
+        w2 *= 1.0 / se
+        np.square(w2, out=w2)
+        np.subtract(r2, w2, out=w2)
+        k = np.argmax(w2, axis=1)
+        w2 = w2[np.arange(y.size), k]
+        covered = w2 > 0.0
+        k[~covered] = 0
+        w = np.sqrt(np.maximum(w2, 0.0))
+        wk = np.maximum(w, 1e-3)
+        slice_k, dyc_f, dr_f = [k], [(y - yc[k]) / (se * se * wk)], [radius[k] / wk]
+        out = [w - self.w_rows]
+        for d2, y_edge, side in self.caps:
+            edge, kc = self._cap(yc, radius, r2, d2, side)
+            out.append(np.where(kc >= 0, edge - y_edge, -side * 10.0))
+            kc[kc < 0] = 0
+            slice_k.append(kc)
+            dyc_f.append(np.ones(d2.size))
+            dr_f.append(side * se * radius[kc] / np.sqrt(np.maximum(r2[kc] - d2, 1e-2)))
         coef = p[2:]
-        return yc, np.maximum(basis @ coef, 1e-6), deriv @ coef, (basis, deriv)
+        out.append(self.smoothing * (coef[2:] - 2.0 * coef[1:-1] + coef[:-2]))
+        # dR/dz tan = dR/dY cos tan = dR/dY sin
+        out.append(_HIDDEN_WEIGHT_PX * np.maximum(np.abs(slope * se) - _MAX_TILT, 0.0))
+        self._state = _ModelState(
+            p=p.copy(), residuals=np.concatenate(out), data_slice=np.concatenate(slice_k),
+            dyc_factor=np.concatenate(dyc_f), dr_factor=np.concatenate(dr_f), slope=slope,
+            interval=interval, s=s)
+        return self._state
+
+    def _cap(self, yc: FloatArray, radius: FloatArray, r2: FloatArray, d2: FloatArray,
+             side: float) -> tuple[FloatArray, IntArray]:
+        """Silhouette above (side = +1) or below (-1) the columns at squared offsets d2 from
+        the axis: the extreme of yc +- sin sqrt(R^2 - d^2) over the slices wider than |d|.
+        Returns the edge and its slice, -1 where no slice is that wide."""
+        order = radius if side > 0 else radius[::-1]
+        wider_after = np.maximum.accumulate(order[::-1])[-2::-1]  # widest after each slice
+        keep = np.append(order[:-1] > wider_after, True)
+        cand = np.flatnonzero(keep if side > 0 else keep[::-1])
+        q2 = r2[cand] - d2[:, None]
+        valid = q2 >= 0.0
+        np.maximum(q2, 0.0, out=q2)
+        np.sqrt(q2, out=q2)
+        q2 *= self.se
+        q2 += side * yc[cand]
+        q2[~valid] = -np.inf
+        j = np.argmax(q2, axis=1)
+        edge = side * q2[np.arange(d2.size), j]
+        return edge, np.where(valid[np.arange(d2.size), j], cand[j], -1)
 
     def residuals(self, p: FloatArray) -> FloatArray:
-        yc, radius, slope, _ = self.slices(p)
-        out = [_side_edges(yc, radius, self.y_rows, self.se)[0] - self.w_rows]
-        for d, y, side in self.caps:
-            edge, _ = _cap_edges(yc, radius, d, side, self.se)
-            out.append(np.nan_to_num(edge - y, nan=-side * 10.0))
-        out.append(self.diff2 @ p[2:])
-        # dR/dz tan = dR/dY cos tan = dR/dY sin
-        out.append(_HIDDEN_WEIGHT_PX * np.maximum(np.abs(slope * self.se) - _MAX_TILT, 0.0))
-        return np.concatenate(out)
+        """Silhouette residuals (rows, top columns, bottom columns, px), then the penalties."""
+        return self.evaluate(p).residuals
 
-    def jacobian(self, p: FloatArray) -> FloatArray:
-        se, xi = self.se, self.xi
-        yc, radius, slope, (basis, deriv) = self.slices(p)
-        # d(yc, R)/d(v0, y_top, coef) per slice
-        dyc = np.stack([1.0 - xi, xi], axis=1)
-        dr = np.concatenate([slope[:, None] * dyc, basis], axis=1)
-        dyc = np.concatenate([dyc, np.zeros((xi.size, self.n_coef))], axis=1)
-        w, k = _side_edges(yc, radius, self.y_rows, se)
-        wk = np.maximum(w, 1e-3)[:, None]
-        blocks = [(radius[k, None] * dr[k] + ((self.y_rows - yc[k]) / se**2)[:, None] * dyc[k])
-                  / wk]
-        for d, _, side in self.caps:
-            _, k = _cap_edges(yc, radius, d, side, se)
-            q = np.sqrt(np.maximum(radius[k] ** 2 - d**2, 1e-2))
-            blocks.append(dyc[k] + (side * se * radius[k] / q)[:, None] * dr[k])
-        blocks.append(np.concatenate([np.zeros((self.diff2.shape[0], 2)), self.diff2], axis=1))
-        tilt = slope * se
-        active = (np.abs(tilt) > _MAX_TILT) * np.sign(tilt) * _HIDDEN_WEIGHT_PX * se
-        blocks.append(np.concatenate([np.zeros((xi.size, 2)), active[:, None] * deriv], axis=1))
-        return np.concatenate(blocks)
+    def normal_equations(self, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """J^T J and J^T r at p, from the non-zeros of J, summed per slice.
+
+        Data row i (slice k) is b_i dyc_k/dp + a_i dR_k/dp with dyc_k = (1 - xi_k, xi_k, 0)
+        and dR_k = (slope_k (1 - xi_k), slope_k xi_k, basis_k), so it is e_i t_k on (v0, y_top)
+        with t_k = (1 - xi_k, xi_k) and e_i = b_i + a_i slope_k, and a_i basis_k on the 4
+        coefficients of slice k. Its products only need the sums over each slice's rows of
+        e^2, e a, a^2, e r and a r. The hidden-slope penalty's active rows are
+        sign 10 sin dbasis_k/dY; the smoothness penalty's block is constant."""
+        st = self.evaluate(p)
+        n = self.n_coef
+        r = st.residuals
+        k = st.data_slice
+        a = st.dr_factor
+        e = st.dyc_factor + a * st.slope[k]
+        r_data = r[:self.n_data]
+        ee, ea, aa, er, ar = (np.bincount(k, w, minlength=self.xi.size)
+                              for w in (e * e, e * a, a * a, e * r_data, a * r_data))
+        pieces = self.pieces[st.interval]  # (slice, function, power)
+        basis = _horner(pieces, st.s[:, None])  # (slice, 4)
+        first, t = st.interval, self.dyc_dp
+        hidden = r[self.n_data + n - 2:]
+        active = np.flatnonzero(hidden > 0.0)
+        if active.size:  # rows of their own, on the coefficients only
+            sign = np.sign(st.slope[active]) * _HIDDEN_WEIGHT_PX * self.se
+            dbasis = _horner_slope(pieces[active], st.s[active, None])
+            dbasis *= (sign * self.inv_width[first[active]])[:, None]
+            zero, one = np.zeros(active.size), np.ones(active.size)
+            basis = np.concatenate([basis, dbasis])
+            first = np.concatenate([first, first[active]])
+            t = np.concatenate([t, np.zeros((active.size, 2))])
+            ee, ea, er = (np.concatenate([v, zero]) for v in (ee, ea, er))
+            aa = np.concatenate([aa, one])
+            ar = np.concatenate([ar, hidden[active]])
+        idx = (first[:, None] + np.arange(4)).ravel()  # coefficient of every basis value
+        jtj = np.empty((n + 2, n + 2))
+        jtj[:2, :2] = (t * ee[:, None]).T @ t
+        cross = t * ea[:, None]
+        for c in range(2):
+            jtj[c, 2:] = np.bincount(idx, (cross[:, c:c + 1] * basis).ravel(), minlength=n)
+        jtj[2:, :2] = jtj[:2, 2:].T
+        pairs = (idx.reshape(-1, 4, 1) * n + idx.reshape(-1, 1, 4)).ravel()
+        outer = ((aa[:, None] * basis)[:, :, None] * basis[:, None, :]).ravel()
+        jtj[2:, 2:] = np.bincount(pairs, outer, minlength=n * n).reshape(n, n)
+        jtj[2:, 2:] += self.smoothing_normal
+        jtr = np.empty(n + 2)
+        jtr[:2] = er @ t
+        jtr[2:] = np.bincount(idx, (ar[:, None] * basis).ravel(), minlength=n)
+        jtr[2:] += self.smoothing_normal @ p[2:]
+        return jtj, jtr
+
+
+def _cholesky(a: FloatArray) -> FloatArray | None:
+    """Lower Cholesky factor of a symmetric positive definite matrix; None if it is not."""
+    low, info = linalg.lapack.dpotrf(a, lower=1)
+    return low if info == 0 else None
+
+
+class _LMSubproblem:
+    """The Levenberg-Marquardt step for one Jacobian and scaling (MINPACK ``lmpar``, on the
+    normal equations): x = (J^T J + par D^2)^-1 J^T r; the step is -x. The Gauss-Newton step
+    (par = 0) and the bounds' ingredients do not depend on the step bound, so they are
+    computed once and reused by the retries after a rejected step."""
+
+    def __init__(self, jtj: FloatArray, jtr: FloatArray, diag: FloatArray) -> None:
+        lapack = linalg.lapack
+        self.jtj, self.jtr, self.diag = jtj, jtr, diag
+        self.d2 = diag * diag
+        low = _cholesky(jtj)
+        if low is not None:
+            self.x_gn = lapack.dpotrs(low, jtr, lower=1)[0]
+        else:  # J is rank deficient: the minimum-norm Gauss-Newton step
+            self.x_gn = np.linalg.lstsq(jtj, jtr, rcond=None)[0]
+        dx = diag * self.x_gn
+        self.dxnorm_gn = float(np.sqrt(dx @ dx))
+        self.w2_gn = 0.0  # |L^-1 D (D x) / |D x||^2 for the lower bound (0: none)
+        if low is not None and self.dxnorm_gn > 0.0:
+            w = lapack.dtrtrs(low, diag * dx / self.dxnorm_gn, lower=1)[0]
+            self.w2_gn = float(w @ w)
+        scaled_gradient = jtr / diag
+        self.gnorm = float(np.sqrt(scaled_gradient @ scaled_gradient))
+
+    def step(self, delta: float, par: float) -> tuple[FloatArray, float]:
+        """The step and par for the bound delta, starting from the previous par: par = 0 if
+        the Gauss-Newton step stays within 1.1 delta in the scaled norm |D x|, else par such
+        that |D x| is within 10 % of delta (at most 10 iterations of MINPACK's safeguarded
+        Newton iteration on par)."""
+        lapack = linalg.lapack
+        dwarf = np.finfo(float).tiny
+        diag, jtj, jtr = self.diag, self.jtj, self.jtr
+        fp = self.dxnorm_gn - delta
+        if fp <= 0.1 * delta:
+            return -self.x_gn, 0.0
+        parl = fp / delta / self.w2_gn if self.w2_gn > 0.0 else 0.0  # lower bound
+        paru = self.gnorm / delta  # upper bound
+        if paru == 0.0:
+            paru = dwarf / min(delta, 0.1)
+        par = min(max(par, parl), paru)
+        if par == 0.0:
+            par = self.gnorm / self.dxnorm_gn
+        diagonal = np.arange(diag.size)
+        x = self.x_gn
+        for iteration in range(1, 11):
+            if par == 0.0:
+                par = max(dwarf, 0.001 * paru)
+            damped = jtj.copy()
+            damped[diagonal, diagonal] += par * self.d2
+            low = _cholesky(damped)
+            if low is None:  # not positive definite in floating point: solve it directly
+                x = np.linalg.solve(damped, jtr)
+            else:
+                x = lapack.dpotrs(low, jtr, lower=1)[0]
+            dx = diag * x
+            dxnorm = float(np.sqrt(dx @ dx))
+            previous, fp = fp, dxnorm - delta
+            if (abs(fp) <= 0.1 * delta or (parl == 0.0 and fp <= previous < 0.0)
+                    or iteration == 10 or low is None):
+                break
+            w = lapack.dtrtrs(low, diag * dx / dxnorm, lower=1)[0]
+            correction = fp / delta / float(w @ w)
+            if fp > 0.0:
+                parl = max(parl, par)
+            elif fp < 0.0:
+                paru = min(paru, par)
+            par = max(parl, par + correction)
+        return -x, par
+
+
+def _levenberg_marquardt(model: _SilhouetteModel, x0: FloatArray, max_nfev: int,
+                         tol: float = 1e-8) -> FloatArray:
+    """Minimise |r(p)|^2 from x0: MINPACK's ``lmder``, which ``scipy.optimize.least_squares``
+    runs for method="lm", x_scale="jac" and ftol = xtol = gtol = tol, step for step, but on the
+    normal equations from ``model.normal_equations`` instead of a QR factorisation of the
+    dense Jacobian. The same scaling (the Jacobian's column norms, never decreasing), initial
+    step bound (100 |D x0|), step acceptance, updates of the bound and of par, the same
+    stopping tests, and at most ``max_nfev`` residual evaluations.
+
+    The step for step matters: the silhouette's envelope has a kink wherever the widest slice
+    changes, which shrinks the step bound, and many fits stop there or at ``max_nfev``. Where
+    they stop depends on the path, so another solver (or a different start) would give other
+    contours, not just the same minimum faster.
+    """
+    eps = np.finfo(float).eps
+    x = np.array(x0, dtype=np.float64)
+    f = model.residuals(x)
+    fnorm = float(np.sqrt(f @ f))
+    nfev = 1
+    par = 0.0
+    first = True
+    diag = np.ones_like(x)
+    delta = xnorm = 0.0
+    while True:
+        jtj, jtr = model.normal_equations(x)
+        col_norms = np.sqrt(np.maximum(np.diag(jtj), 0.0))
+        if first:
+            diag = np.where(col_norms == 0.0, 1.0, col_norms)
+            xnorm = float(np.linalg.norm(diag * x))
+            delta = 100.0 * xnorm if xnorm != 0.0 else 100.0
+        gnorm = 0.0
+        nonzero = col_norms != 0.0
+        if fnorm != 0.0 and nonzero.any():
+            gnorm = float(np.max(np.abs(jtr[nonzero]) / col_norms[nonzero])) / fnorm
+        if gnorm <= tol:
+            return x
+        diag = np.maximum(diag, col_norms)
+        subproblem = _LMSubproblem(jtj, jtr, diag)
+        while True:  # until a step is accepted (or a test stops the fit)
+            step, par = subproblem.step(delta, par)
+            trial = x + step
+            scaled_step = diag * step
+            pnorm = float(np.sqrt(scaled_step @ scaled_step))
+            if first:
+                delta = min(delta, pnorm)
+            f = model.residuals(trial)
+            fnorm1 = float(np.sqrt(f @ f))
+            nfev += 1
+            actred = 1.0 - (fnorm1 / fnorm) ** 2 if 0.1 * fnorm1 < fnorm else -1.0
+            temp1 = np.sqrt(max(float(step @ jtj @ step), 0.0)) / fnorm
+            temp2 = float(np.sqrt(par)) * pnorm / fnorm
+            prered = temp1**2 + temp2**2 / 0.5
+            dirder = -(temp1**2 + temp2**2)
+            ratio = actred / prered if prered != 0.0 else 0.0
+            if ratio <= 0.25:
+                temp = 0.5 if actred >= 0.0 else 0.5 * dirder / (dirder + 0.5 * actred)
+                if 0.1 * fnorm1 >= fnorm or temp < 0.1:
+                    temp = 0.1
+                delta = temp * min(delta, pnorm / 0.1)
+                par /= temp
+            elif par == 0.0 or ratio >= 0.75:
+                delta = pnorm / 0.5
+                par *= 0.5
+            accepted = ratio >= 1e-4
+            if accepted:
+                x, fnorm, first = trial, fnorm1, False
+                xnorm = float(np.linalg.norm(diag * x))
+            small_reduction = abs(actred) <= tol and prered <= tol and 0.5 * ratio <= 1.0
+            if small_reduction or delta <= tol * xnorm or nfev >= max_nfev:
+                return x
+            if ((abs(actred) <= eps and prered <= eps and 0.5 * ratio <= 1.0)
+                    or delta <= eps * xnorm or gnorm <= eps):
+                return x
+            if accepted:
+                break
 
 
 def _fit_geometry(
@@ -636,9 +918,8 @@ def _fit_geometry(
     x = np.concatenate([[v0, y_top], np.full(model.n_coef, float(np.median(half[side_rows])))])
     for smoothing in _SMOOTHING_STAGES_PX:  # stiff first, then let the data speak
         model.set_smoothing(smoothing)
-        x = optimize.least_squares(model.residuals, x, jac=model.jacobian, method="lm",
-                                   x_scale="jac", max_nfev=_MAX_EVALUATIONS).x
-    _, radius, _, _ = model.slices(x)
+        x = _levenberg_marquardt(model, x, _MAX_EVALUATIONS)
+    _, radius, _ = model.slices(x)
     v0, height = float(x[0]), float((x[1] - x[0]) / ce)
     if height <= 0.0 or not np.all(radius > 1e-3):
         raise ContourExtractionError("inconsistent silhouette: no positive height and radius "
@@ -658,14 +939,45 @@ def _fit_geometry(
                      asymmetry_px=float(np.sqrt(np.mean((mids - axis) ** 2))))
 
 
+_RING_CHUNK_SAMPLES = 2048  # per block of rings in ``_ring_means``
+
+
 def _ring_means(
     img: FloatArray, clearance: FloatArray, rows: FloatArray, cols: FloatArray, margin: float
 ) -> tuple[FloatArray, IntArray]:
-    """Mean over the clean points of each ring (rows of the arrays) and their count."""
-    coords = np.stack([rows.ravel(), cols.ravel()])
-    vals = ndimage.map_coordinates(img, coords, order=1, mode="nearest").reshape(rows.shape)
-    clear = ndimage.map_coordinates(clearance, coords, order=1, mode="constant", cval=0.0)
-    ok = (clear.reshape(rows.shape) >= margin) & np.isfinite(vals)
+    """Mean over the clean points of each ring (rows of the arrays) and their count.
+
+    The image and the clearance are interpolated bilinearly, with one set of weights, as
+    ``scipy.ndimage.map_coordinates(order=1)`` would (the image extended by its edge values,
+    the clearance by 0 outside), at a fraction of its cost. The rings go in blocks of about
+    ``_RING_CHUNK_SAMPLES`` samples: temporaries that large or larger are returned to the
+    operating system when freed, and faulting them in again dominated the cost."""
+    n_rings = rows.shape[0]
+    if rows.size > _RING_CHUNK_SAMPLES and n_rings > 1:
+        step = max(_RING_CHUNK_SAMPLES // rows.shape[1], 1)
+        parts = [_ring_means(img, clearance, rows[i:i + step], cols[i:i + step], margin)
+                 for i in range(0, n_rings, step)]
+        return (np.concatenate([p[0] for p in parts]),
+                np.concatenate([p[1] for p in parts]))
+    n_r, n_c = img.shape
+    r, c = rows.ravel(), cols.ravel()
+    inside = (r >= 0.0) & (r <= n_r - 1) & (c >= 0.0) & (c <= n_c - 1)
+    r = np.clip(r, 0.0, n_r - 1)
+    c = np.clip(c, 0.0, n_c - 1)
+    r0 = np.minimum(r.astype(np.intp), n_r - 2)  # floor (r >= 0); the last row from below
+    c0 = np.minimum(c.astype(np.intp), n_c - 2)
+    fr, fc = r - r0, c - c0
+    gr, gc = 1.0 - fr, 1.0 - fc
+    i00 = r0 * n_c + c0
+    corners = (i00, i00 + 1, i00 + n_c, i00 + n_c + 1)
+
+    def interpolate(a: FloatArray) -> FloatArray:
+        v00, v01, v10, v11 = (a.ravel().take(i) for i in corners)
+        return (v00 * gc + v01 * fc) * gr + (v10 * gc + v11 * fc) * fr
+
+    vals = interpolate(img).reshape(rows.shape)
+    clear = np.where(inside, interpolate(clearance), 0.0).reshape(rows.shape)
+    ok = (clear >= margin) & np.isfinite(vals)
     n = ok.sum(axis=1)
     total = np.where(ok, vals, 0.0).sum(axis=1)
     mean = np.divide(total, n, out=np.full(n.shape, np.nan), where=n > 0)
@@ -738,6 +1050,15 @@ def _measured_nodes(geo: _Geometry) -> tuple[FloatArray, FloatArray]:
     return z_nodes[:N_ROWS], r_nodes[N_ROWS:]
 
 
+def _reach(dist: FloatArray, clean: BoolArray, s: ContourExtractionSettings) -> float:
+    """How far from the end (dist = 0) ``_extrapolate`` may use clean samples for targets at
+    dist >= 0: the first clean one d0, plus the window or the gap (at most d0). Inf if none."""
+    if not clean.any():
+        return float("inf")
+    d0 = float(dist[clean].min())
+    return d0 + max(s.extrapolation_window_px, d0)
+
+
 def _lateral_values(
     sm: _Sampler, xi_nodes: FloatArray, s: ContourExtractionSettings
 ) -> tuple[FloatArray, IntArray, BoolArray, float]:
@@ -752,10 +1073,27 @@ def _lateral_values(
     height = sm.geo.height
     y_rim = float(sm.meridian(np.array([1.0]))[0])
     xi_fine = np.linspace(0.0, 1.0, int(np.ceil(2.0 * height)) + 2)
-    fine, fine_n = sm.lateral(xi_fine)
     z_fine = xi_fine * height
-    clean = (fine_n >= _MIN_RING_SAMPLES) & (y_rim - sm.meridian(xi_fine) >= margin)
+    from_top = height - z_fine
     half = z_fine <= 0.5 * height
+    # Only the clean rings nearest to each end are used: from the first one d0 on, over the
+    # window or the gap bridged (at most d0). So the rings are sampled in a band at each end,
+    # widened until it holds all of those (or all rings); the others are never needed.
+    fine = np.full(xi_fine.size, np.nan)
+    clean = np.zeros(xi_fine.size, dtype=bool)
+    done = np.zeros(xi_fine.size, dtype=bool)
+    band = 3.0 * s.extrapolation_window_px
+    while True:
+        todo = ~done & ((z_fine <= band) | (from_top <= band))
+        if todo.any():
+            fine[todo], counts = sm.lateral(xi_fine[todo])
+            clean[todo] = ((counts >= _MIN_RING_SAMPLES)
+                           & (y_rim - sm.meridian(xi_fine[todo]) >= margin))
+            done |= todo
+        if done.all() or max(_reach(z_fine, clean & half, s),
+                              _reach(from_top, clean & ~half, s)) <= band:
+            break
+        band *= 2.0
     lower, upper = clean & half, clean & ~half
 
     values, n = sm.lateral(xi_nodes)
