@@ -351,7 +351,11 @@ class _Geometry:
 # --- pipeline --------------------------------------------------------------------------------
 
 
-def _validated_image(image: object, s: ContourExtractionSettings) -> tuple[FloatArray, int]:
+def _validated_image(
+    image: object, s: ContourExtractionSettings
+) -> tuple[npt.NDArray[np.floating], BoolArray | None, int]:
+    """The pixels (float32 or float64, not copied), which of them are finite (None: all) and
+    how many are not. Only the part's window is converted to float64 later (``_window``)."""
     if not isinstance(image, np.ndarray):
         raise ContourExtractionError(f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim != 2:
@@ -365,28 +369,45 @@ def _validated_image(image: object, s: ContourExtractionSettings) -> tuple[Float
         )
     if min(image.shape) < 8:
         raise ContourExtractionError(f"image too small: shape {image.shape}")
-    img = image.astype(np.float64)
-    bad = ~np.isfinite(img)
-    n_bad = int(bad.sum())
-    if n_bad > s.max_invalid_fraction * img.size:
+    pixels = image if image.dtype in (np.float32, np.float64) else image.astype(np.float64)
+    finite = np.isfinite(pixels)
+    n_bad = int(pixels.size - np.count_nonzero(finite))
+    if n_bad > s.max_invalid_fraction * pixels.size:
         raise ContourExtractionError(
-            f"image has {n_bad} NaN/inf pixels ({n_bad / img.size:.2%}); at most "
+            f"image has {n_bad} NaN/inf pixels ({n_bad / pixels.size:.2%}); at most "
             f"{s.max_invalid_fraction:.2%} tolerated"
         )
-    if n_bad:
-        img[bad] = -np.inf  # below any threshold: background
-    return img, n_bad
+    return pixels, (finite if n_bad else None), n_bad
 
 
-def _segment(img: FloatArray, s: ContourExtractionSettings) -> BoolArray:
-    hot = img > s.threshold_c
-    if not hot.any():
-        hottest = float(np.max(img[np.isfinite(img)])) if np.isfinite(img).any() else np.nan
+def _window(pixels: npt.NDArray[np.floating], finite: BoolArray | None,
+            win: tuple[slice, slice]) -> FloatArray:
+    """The pixels of a window as float64, non-finite ones at -inf (below any threshold:
+    background)."""
+    img = pixels[win].astype(np.float64)
+    if finite is not None:
+        img[~finite[win]] = -np.inf
+    return img
+
+
+def _segment(pixels: npt.NDArray[np.floating], finite: BoolArray | None,
+             s: ContourExtractionSettings) -> tuple[BoolArray, int, int]:
+    """The workpiece: the largest connected region of finite pixels above the threshold, as a
+    mask over its bounding box, and the box's first row and column in the image. Labelled
+    within the bounding box of all such pixels only (the same regions, a smaller array)."""
+    hot = np.greater(pixels, np.float64(s.threshold_c))  # compared in float64, as documented
+    if finite is not None:
+        hot &= finite
+    hot_rows, hot_cols = np.flatnonzero(hot.any(axis=1)), np.flatnonzero(hot.any(axis=0))
+    if not hot_rows.size:
+        usable = pixels if finite is None else pixels[finite]
+        hottest = float(np.max(usable)) if usable.size else np.nan
         raise ContourExtractionError(
             f"no workpiece found: no pixel above threshold {s.threshold_c:.0f} C "
             f"(hottest {hottest:.0f} C)"
         )
-    labels, n = ndimage.label(hot)
+    r0, c0 = int(hot_rows[0]), int(hot_cols[0])
+    labels, n = ndimage.label(hot[r0:hot_rows[-1] + 1, c0:hot_cols[-1] + 1])
     sizes = np.bincount(labels.ravel(), minlength=n + 1)
     sizes[0] = 0
     biggest = int(np.argmax(sizes))
@@ -396,11 +417,23 @@ def _segment(img: FloatArray, s: ContourExtractionSettings) -> BoolArray:
             f"{sizes[biggest]} px, fewer than min_workpiece_px = {s.min_workpiece_px}"
         )
     mask = labels == biggest
-    if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    top, left = r0 + int(rows[0]), c0 + int(cols[0])
+    bottom, right = r0 + int(rows[-1]), c0 + int(cols[-1])
+    if top == 0 or left == 0 or bottom == pixels.shape[0] - 1 or right == pixels.shape[1] - 1:
         raise ContourExtractionError(
             "workpiece touches the image border: the part is cut off (move or zoom the camera)"
         )
-    return mask
+    return mask[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], top, left
+
+
+def _paste(part: BoolArray, top: int, left: int, shape: tuple[int, int], r0: int,
+           c0: int) -> BoolArray:
+    """The part's mask (its bounding box at top, left) in a window of the given shape whose
+    first pixel is (r0, c0)."""
+    out = np.zeros(shape, dtype=bool)
+    out[top - r0:top - r0 + part.shape[0], left - c0:left - c0 + part.shape[1]] = part
+    return out
 
 
 def _edge_level(t_out: FloatArray, t_in: FloatArray, lam: float | None) -> FloatArray:
@@ -576,6 +609,9 @@ class _SilhouetteModel:
         self.starts = knots[3:self.n_coef]
         self.inv_width = 1.0 / (knots[4:self.n_coef + 1] - self.starts)
         self.windows = np.arange(inner.size - 1)[:, None] + np.arange(4)  # coefficients
+        four = np.arange(4)
+        self.pair_offsets = (four[:, None] * self.n_coef + four[None, :]).ravel()  # in J^T J
+        self.face_offsets = np.array([[0], [self.n_coef]])  # rows v0, y_top of J^T J
         self.y_range = (lo, hi)
         self.n_data = y_rows.size + d_top.size + d_bottom.size
         self._state: _ModelState | None = None
@@ -689,14 +725,13 @@ class _SilhouetteModel:
         r_data = r[:self.n_data]
         ee, ea, aa, er, ar = (np.bincount(k, w, minlength=self.xi.size)
                               for w in (e * e, e * a, a * a, e * r_data, a * r_data))
-        pieces = self.pieces[st.interval]  # (slice, function, power)
-        basis = _horner(pieces, st.s[:, None])  # (slice, 4)
+        basis = _horner(self.pieces[st.interval], st.s[:, None])  # (slice, 4)
         first, t = st.interval, self.dyc_dp
         hidden = r[self.n_data + n - 2:]
         active = np.flatnonzero(hidden > 0.0)
         if active.size:  # rows of their own, on the coefficients only
             sign = np.sign(st.slope[active]) * _HIDDEN_WEIGHT_PX * self.se
-            dbasis = _horner_slope(pieces[active], st.s[active, None])
+            dbasis = _horner_slope(self.pieces[st.interval[active]], st.s[active, None])
             dbasis *= (sign * self.inv_width[first[active]])[:, None]
             zero, one = np.zeros(active.size), np.ones(active.size)
             basis = np.concatenate([basis, dbasis])
@@ -705,20 +740,20 @@ class _SilhouetteModel:
             ee, ea, er = (np.concatenate([v, zero]) for v in (ee, ea, er))
             aa = np.concatenate([aa, one])
             ar = np.concatenate([ar, hidden[active]])
-        idx = (first[:, None] + np.arange(4)).ravel()  # coefficient of every basis value
+        idx = first[:, None] + np.arange(4)  # coefficient of every basis value
         jtj = np.empty((n + 2, n + 2))
         jtj[:2, :2] = (t * ee[:, None]).T @ t
-        cross = t * ea[:, None]
-        for c in range(2):
-            jtj[c, 2:] = np.bincount(idx, (cross[:, c:c + 1] * basis).ravel(), minlength=n)
+        cross = (t * ea[:, None])[:, :, None] * basis[:, None, :]  # (slice, face, coefficient)
+        jtj[:2, 2:] = np.bincount((idx[:, None, :] + self.face_offsets).ravel(), cross.ravel(),
+                                  minlength=2 * n).reshape(2, n)
         jtj[2:, :2] = jtj[:2, 2:].T
-        pairs = (idx.reshape(-1, 4, 1) * n + idx.reshape(-1, 1, 4)).ravel()
-        outer = ((aa[:, None] * basis)[:, :, None] * basis[:, None, :]).ravel()
-        jtj[2:, 2:] = np.bincount(pairs, outer, minlength=n * n).reshape(n, n)
+        pairs = (first * (n + 1))[:, None] + self.pair_offsets
+        outer = (aa[:, None] * basis)[:, :, None] * basis[:, None, :]
+        jtj[2:, 2:] = np.bincount(pairs.ravel(), outer.ravel(), minlength=n * n).reshape(n, n)
         jtj[2:, 2:] += self.smoothing_normal
         jtr = np.empty(n + 2)
         jtr[:2] = er @ t
-        jtr[2:] = np.bincount(idx, (ar[:, None] * basis).ravel(), minlength=n)
+        jtr[2:] = np.bincount(idx.ravel(), (ar[:, None] * basis).ravel(), minlength=n)
         jtr[2:] += self.smoothing_normal @ p[2:]
         return jtj, jtr
 
@@ -1150,14 +1185,14 @@ def extract_contour(
     The corner (lateral node 20 = top node 0) is the mean of its two extrapolations.
     """
     s = settings if settings is not None else ContourExtractionSettings()
-    full, n_bad = _validated_image(image, s)
-    mask_full = _segment(full, s)
-    rr, cc = np.nonzero(mask_full)
+    pixels, finite, n_bad = _validated_image(image, s)
+    part, top_row, left_col = _segment(pixels, finite, s)
     pad = 8
-    r0, c0 = max(int(rr.min()) - pad, 0), max(int(cc.min()) - pad, 0)
-    win = (slice(r0, int(rr.max()) + pad + 1), slice(c0, int(cc.max()) + pad + 1))
-    img = full[win]
-    mask = np.asarray(ndimage.binary_fill_holes(mask_full[win]), dtype=bool)
+    r0, c0 = max(top_row - pad, 0), max(left_col - pad, 0)
+    win = (slice(r0, top_row + part.shape[0] + pad), slice(c0, left_col + part.shape[1] + pad))
+    img = _window(pixels, finite, win)
+    mask = np.asarray(ndimage.binary_fill_holes(_paste(part, top_row, left_col, img.shape, r0,
+                                                       c0)), dtype=bool)
     lam = s.wavelength_um
 
     outside = ~ndimage.maximum_filter(mask, size=7)
@@ -1237,8 +1272,10 @@ def estimate_elevation_deg(
     part whose top face is as wide as the part below it (an undeformed billet, s0); raises
     ContourExtractionError on a barrel."""
     s = settings if settings is not None else ContourExtractionSettings()
-    full, _ = _validated_image(image, s)
-    mask_full = _segment(full, s)
+    pixels, finite, _ = _validated_image(image, s)
+    part, top_row, left_col = _segment(pixels, finite, s)
+    full = _window(pixels, finite, (slice(None), slice(None)))
+    mask_full = _paste(part, top_row, left_col, full.shape, 0, 0)
     mask = np.asarray(ndimage.binary_fill_holes(mask_full), dtype=bool)
     edges = _silhouette(full, mask, s.wavelength_um)
     el = s.elevation_deg
