@@ -19,6 +19,7 @@ import re
 import secrets
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -255,3 +256,32 @@ def _valid_contours(messages: list[tuple[str, str, bytes, int]]) -> int:
 
     return sum(deserialize_message(cdr, SurfaceTemperature).valid
                for topic, _, cdr, _ in messages if topic.endswith("surface_temperature"))
+
+
+@pytest.mark.ros
+def test_static_peers_discover_across_the_link_with_the_udp_profile(
+        two_hosts: TwoHosts, ros_domain: int) -> None:
+    """Unicast discovery to listed peers (LOCALHOST + ROS_STATIC_PEERS, what SECURITY.md
+    suggests where multicast discovery is not wanted): with the project's UDP profile the two
+    hosts find each other and messages arrive intact across the veth."""
+    pubsub = Path(__file__).parent / "procs" / "pubsub.py"
+    base = isolated_env(ros_domain) | {"FASTRTPS_DEFAULT_PROFILES_FILE": str(UDP_PROFILE)}
+    before = two_hosts.counters(two_hosts.ctrl, two_hosts.ctrl_if)
+    sub = subprocess.Popen([*two_hosts.wrapper(two_hosts.ctrl), sys.executable, str(pubsub),
+                            "sub", "3"], env=base | {"ROS_STATIC_PEERS": "10.231.0.1"},
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        pub = subprocess.run([*two_hosts.wrapper(two_hosts.cell), sys.executable, str(pubsub),
+                              "pub", "3"], env=base | {"ROS_STATIC_PEERS": "10.231.0.2"},
+                             capture_output=True, text=True, timeout=60, check=False)
+        out, err = sub.communicate(timeout=60)
+    finally:
+        if sub.poll() is None:
+            sub.kill()
+            sub.wait()
+    assert pub.returncode == 0 and sub.returncode == 0, (pub.stderr, err)
+    received = [json.loads(line) for line in out.splitlines()]
+    assert [m["workpiece_id"] for m in received] == ["wp-000", "wp-001", "wp-002"]
+    assert received[2]["data"][:2] == [2.0, 2.25]  # contents as published (procs/pubsub.py)
+    grown = two_hosts.counters(two_hosts.ctrl, two_hosts.ctrl_if)["rx_bytes"] - before["rx_bytes"]
+    assert grown >= 3 * 6 * 21 * 11 * 4  # the three 1386-float messages came over the veth
