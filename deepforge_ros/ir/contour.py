@@ -482,13 +482,15 @@ def _first_edges(img: FloatArray, mask: BoolArray, lam: float | None) -> FloatAr
 def _silhouette(
     img: FloatArray, mask: BoolArray, lam: float | None
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Left and right edge column per row, top and bottom edge row per column (NaN if none)."""
+    """Left and right edge column per row, top and bottom edge row per column (NaN if none).
+    Every line is independent, so the rows scanned from both ends go in one call, and so do the
+    columns."""
     n_r, n_c = img.shape
-    left = _first_edges(img, mask, lam)
-    right = (n_c - 1) - _first_edges(img[:, ::-1], mask[:, ::-1], lam)
-    top = _first_edges(img.T, mask.T, lam)
-    bottom = (n_r - 1) - _first_edges(img.T[:, ::-1], mask.T[:, ::-1], lam)
-    return left, right, top, bottom
+    rows = _first_edges(np.concatenate([img, img[:, ::-1]]),
+                        np.concatenate([mask, mask[:, ::-1]]), lam)
+    cols = _first_edges(np.concatenate([img.T, img.T[:, ::-1]]),
+                        np.concatenate([mask.T, mask.T[:, ::-1]]), lam)
+    return rows[:n_r], (n_c - 1) - rows[n_r:], cols[:n_c], (n_r - 1) - cols[n_c:]
 
 
 def _fit_apex(d: FloatArray, y: FloatArray, sin_el: float, frac: float, r_guess: float,
@@ -541,19 +543,21 @@ def _horner_slope(c: FloatArray, s: FloatArray) -> FloatArray:
     return (3.0 * c[..., 3] * s + 2.0 * c[..., 2]) * s + c[..., 1]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class _ModelState:
     """The silhouette model evaluated at one parameter vector: its residuals and what the normal
     equations need there (``_SilhouetteModel.evaluate``)."""
 
     p: FloatArray
     residuals: FloatArray
-    data_slice: IntArray  # the slice that makes each data residual (rows, top, bottom columns)
-    dyc_factor: FloatArray  # per data residual: d(residual) = b dyc/dp + a dR/dp; b
-    dr_factor: FloatArray  # and a
-    slope: FloatArray  # dR/dY of every slice
-    interval: IntArray  # spline knot interval of every slice
-    s: FloatArray  # and its position there, in [0, 1]
+    yc: FloatArray  # centre Y of every slice
+    radius: FloatArray  # its radius R
+    slope: FloatArray  # and dR/dY
+    interval: IntArray  # its spline knot interval
+    s: FloatArray  # and position there, in [0, 1]
+    row_slice: IntArray  # the widest slice of every row (0 where none reaches it)
+    width: FloatArray  # the half-width there
+    cap_slices: tuple[IntArray, IntArray]  # the top (bottom) slice of every column (0: none)
 
 
 class _SilhouetteModel:
@@ -609,6 +613,15 @@ class _SilhouetteModel:
         self.starts = knots[3:self.n_coef]
         self.inv_width = 1.0 / (knots[4:self.n_coef + 1] - self.starts)
         self.windows = np.arange(inner.size - 1)[:, None] + np.arange(4)  # coefficients
+        # Per interval and basis function: the cubic of the value and of the slope in Y.
+        slope = np.zeros_like(self.pieces)
+        slope[:, :, :3] = self.pieces[:, :, 1:] * np.arange(1.0, 4.0) * self.inv_width[:, None,
+                                                                                       None]
+        self.profile_pieces = np.stack([self.pieces, slope], axis=2)  # (interval, fn, kind, p)
+        self.y_rows_scaled = y_rows / se
+        self.row_index = np.arange(y_rows.size)
+        self.ones = np.ones(max(d_top.size, d_bottom.size))
+        self.caps_se_d2 = (se**2 * d_top**2, se**2 * d_bottom**2)
         four = np.arange(4)
         self.pair_offsets = (four[:, None] * self.n_coef + four[None, :]).ravel()  # in J^T J
         self.face_offsets = np.array([[0], [self.n_coef]])  # rows v0, y_top of J^T J
@@ -639,69 +652,68 @@ class _SilhouetteModel:
 
     def _radius(self, p: FloatArray, interval: IntArray,
                 s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        cubic = np.einsum("ijp,ij->ip", self.pieces, p[2:][self.windows])[interval]
-        return (np.maximum(_horner(cubic, s), 1e-6),
-                _horner_slope(cubic, s) * self.inv_width[interval])
+        """R and dR/dY at the slices: the cubics of R and of its slope on every interval
+        (``profile_pieces``), evaluated together."""
+        cubics = np.einsum("ijkp,ij->ikp", self.profile_pieces, p[2:][self.windows])
+        both = _horner(cubics[interval], s[:, None])
+        return np.maximum(both[:, 0], 1e-6), both[:, 1]
 
     def evaluate(self, p: FloatArray) -> _ModelState:
         """Residuals at p and what the normal equations need there. Kept for the next call:
-        the solver asks for the normal equations where it last evaluated the residuals."""
+        the solver asks for the normal equations where it last evaluated the residuals (and
+        only there, so the Jacobian's factors wait for ``normal_equations``)."""
         if self._state is not None and np.array_equal(self._state.p, p):
             return self._state
-        se = self.se
         yc, interval, s = self._locate(p)
         radius, slope = self._radius(p, interval, s)
         r2 = radius * radius
-        # Rows: the widest slice; none reaches the row: width 0, slice 0.
-        y = self.y_rows
-        w2 = y[:, None] - yc
-        w2 *= 1.0 / se
+        # Rows: the widest slice, by w^2 = R^2 - ((Y - yc) / sin)^2; none reaches the row:
+        # width 0, slice 0.
+        w2 = self.y_rows_scaled[:, None] - yc / self.se
         np.square(w2, out=w2)
         np.subtract(r2, w2, out=w2)
         k = np.argmax(w2, axis=1)
-        w2 = w2[np.arange(y.size), k]
-        covered = w2 > 0.0
-        k[~covered] = 0
+        w2 = w2[self.row_index, k]
+        k[w2 <= 0.0] = 0
         w = np.sqrt(np.maximum(w2, 0.0))
-        wk = np.maximum(w, 1e-3)
-        slice_k, dyc_f, dr_f = [k], [(y - yc[k]) / (se * se * wk)], [radius[k] / wk]
         out = [w - self.w_rows]
-        for d2, y_edge, side in self.caps:
-            edge, kc = self._cap(yc, radius, r2, d2, side)
+        slices = []
+        se_r2 = self.se**2 * r2
+        for (_, y_edge, side), se_d2 in zip(self.caps, self.caps_se_d2, strict=True):
+            edge, kc = self._cap(yc, radius, se_r2, se_d2, side)
             out.append(np.where(kc >= 0, edge - y_edge, -side * 10.0))
             kc[kc < 0] = 0
-            slice_k.append(kc)
-            dyc_f.append(np.ones(d2.size))
-            dr_f.append(side * se * radius[kc] / np.sqrt(np.maximum(r2[kc] - d2, 1e-2)))
+            slices.append(kc)
         coef = p[2:]
         out.append(self.smoothing * (coef[2:] - 2.0 * coef[1:-1] + coef[:-2]))
         # dR/dz tan = dR/dY cos tan = dR/dY sin
-        out.append(_HIDDEN_WEIGHT_PX * np.maximum(np.abs(slope * se) - _MAX_TILT, 0.0))
-        self._state = _ModelState(
-            p=p.copy(), residuals=np.concatenate(out), data_slice=np.concatenate(slice_k),
-            dyc_factor=np.concatenate(dyc_f), dr_factor=np.concatenate(dr_f), slope=slope,
-            interval=interval, s=s)
+        out.append(_HIDDEN_WEIGHT_PX * np.maximum(np.abs(slope * self.se) - _MAX_TILT, 0.0))
+        self._state = _ModelState(p=p.copy(), residuals=np.concatenate(out), yc=yc,
+                                  radius=radius, slope=slope, interval=interval, s=s,
+                                  row_slice=k, width=w, cap_slices=(slices[0], slices[1]))
         return self._state
 
-    def _cap(self, yc: FloatArray, radius: FloatArray, r2: FloatArray, d2: FloatArray,
+    def _cap(self, yc: FloatArray, radius: FloatArray, se_r2: FloatArray, se_d2: FloatArray,
              side: float) -> tuple[FloatArray, IntArray]:
-        """Silhouette above (side = +1) or below (-1) the columns at squared offsets d2 from
-        the axis: the extreme of yc +- sin sqrt(R^2 - d^2) over the slices wider than |d|.
-        Returns the edge and its slice, -1 where no slice is that wide."""
+        """Silhouette above (side = +1) or below (-1) the columns at offsets d from the axis:
+        the extreme of yc +- sqrt(sin^2 R^2 - sin^2 d^2) over the slices wider than |d| (given
+        sin^2 R^2 and sin^2 d^2). Returns the edge and its slice, -1 where none is that wide.
+
+        A slice is dominated, at every column, by any slice above it (for the top; below it
+        for the bottom) that is at least as wide; only the others are searched."""
         order = radius if side > 0 else radius[::-1]
         wider_after = np.maximum.accumulate(order[::-1])[-2::-1]  # widest after each slice
         keep = np.append(order[:-1] > wider_after, True)
         cand = np.flatnonzero(keep if side > 0 else keep[::-1])
-        q2 = r2[cand] - d2[:, None]
+        q2 = se_r2[cand] - se_d2[:, None]
         valid = q2 >= 0.0
         np.maximum(q2, 0.0, out=q2)
         np.sqrt(q2, out=q2)
-        q2 *= self.se
         q2 += side * yc[cand]
         q2[~valid] = -np.inf
         j = np.argmax(q2, axis=1)
-        edge = side * q2[np.arange(d2.size), j]
-        return edge, np.where(valid[np.arange(d2.size), j], cand[j], -1)
+        rows = np.arange(se_d2.size)
+        return side * q2[rows, j], np.where(valid[rows, j], cand[j], -1)
 
     def residuals(self, p: FloatArray) -> FloatArray:
         """Silhouette residuals (rows, top columns, bottom columns, px), then the penalties."""
@@ -717,11 +729,20 @@ class _SilhouetteModel:
         e^2, e a, a^2, e r and a r. The hidden-slope penalty's active rows are
         sign 10 sin dbasis_k/dY; the smoothness penalty's block is constant."""
         st = self.evaluate(p)
-        n = self.n_coef
+        n, se = self.n_coef, self.se
         r = st.residuals
-        k = st.data_slice
-        a = st.dr_factor
-        e = st.dyc_factor + a * st.slope[k]
+        # Per data row: its slice k, b (on dyc) and a (on dR), by the envelope theorem.
+        k_row = st.row_slice
+        wk = np.maximum(st.width, 1e-3)
+        ks, bs = [k_row], [(self.y_rows - st.yc[k_row]) / (se * se * wk)]
+        as_ = [st.radius[k_row] / wk]
+        for (d2, _, side), kc in zip(self.caps, st.cap_slices, strict=True):
+            ks.append(kc)
+            bs.append(self.ones[:d2.size])
+            as_.append(side * se * st.radius[kc]
+                       / np.sqrt(np.maximum(st.radius[kc] ** 2 - d2, 1e-2)))
+        k, a = np.concatenate(ks), np.concatenate(as_)
+        e = np.concatenate(bs) + a * st.slope[k]
         r_data = r[:self.n_data]
         ee, ea, aa, er, ar = (np.bincount(k, w, minlength=self.xi.size)
                               for w in (e * e, e * a, a * a, e * r_data, a * r_data))
