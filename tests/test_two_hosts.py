@@ -91,6 +91,16 @@ class TwoHosts:
         stats = link["stats64"]
         return {f"{d}_{k}": int(stats[d][k]) for d in ("rx", "tx") for k in ("bytes", "packets")}
 
+    def private(self) -> bool:
+        """Each namespace holds only its loopback and its end of the pair, and has no route
+        but the pair's /30: no packet can leave the machine."""
+        for ns, dev in ((self.cell, self.cell_if), (self.ctrl, self.ctrl_if)):
+            links = {link["ifname"] for link in json.loads(_ip("-j", "-n", ns, "link").stdout)}
+            routes = [r["dst"] for r in json.loads(_ip("-j", "-n", ns, "route").stdout)]
+            if links != {"lo", dev} or routes != ["10.231.0.0/30"]:
+                return False
+        return True
+
     def delete(self) -> None:
         for ns in (self.cell, self.ctrl):  # deleting a namespace destroys its end of the pair
             _ip("netns", "del", ns, check=False)
@@ -117,6 +127,7 @@ def two_hosts() -> Iterator[TwoHosts]:
         pytest.skip(f"network namespaces not permitted here: `{' '.join(error.cmd)}` failed "
                     f"with exit {error.returncode}: {error.stderr.strip()}")
     try:
+        assert hosts.private()
         yield hosts
     finally:
         hosts.delete()
