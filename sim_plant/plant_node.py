@@ -116,6 +116,9 @@ class PlantNode(DeepForgeNode):
         self.add_post_set_parameters_callback(lambda _c: self._reconfigure())
         press = self.get_namespace().strip("/").replace("/", "-") or "press"
         self.press = press
+        # Workpiece ids stay unique across restarts of the press: a controller that kept the
+        # history of "press1-000001" must not take a new billet for that finished one.
+        self.session = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         self.worker = threading.Thread(target=self._run, name="press-cycles", daemon=True)
         self.worker.start()
 
@@ -260,7 +263,7 @@ class PlantNode(DeepForgeNode):
                 scenario = scenarios[n % len(scenarios)]
                 camera = IRCamera(CameraSettings(noise_sigma_k=scenario.ir_noise_k),
                                   seed=scenario.seed + n)
-                self._cycle(f"{self.press}-{n + 1:06d}", scenario, camera)
+                self._cycle(f"{self.press}-{self.session}-{n + 1:06d}", scenario, camera)
                 self.counts["cycles"] += 1
         except Exception as error:  # noqa: BLE001 - reported, then the node stays up
             self.get_logger().error(f"press cycle failed: {type(error).__name__}: {error}")

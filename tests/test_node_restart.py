@@ -41,7 +41,7 @@ def shm_clean() -> str:
 @pytest.mark.parametrize("victim", ["mpc", "soft_sensor"])
 def test_a_killed_node_is_bridged_by_the_press_and_rejoins_after_restart(tmp_path, victim):
     namespace = f"restart_{victim}"
-    graph = graph_for(tmp_path, namespace, cycles=3)
+    graph = graph_for(tmp_path, namespace, cycles=4)
     probe = Probe(namespace)
     try:
         graph.start(NODES)
@@ -62,7 +62,7 @@ def test_a_killed_node_is_bridged_by_the_press_and_rejoins_after_restart(tmp_pat
         graph.stop_all()
     presses = run_report.read_run(bag_messages(tmp_path / "bag"))
     cycles = list(presses[f"/{namespace}"].cycles.values())
-    assert len(cycles) == 3 and all(c.quenched for c in cycles)
+    assert len(cycles) == 4 and all(c.quenched for c in cycles)
     # The restarted node serves the last cycle: three optimized decisions, all applied.
     last = cycles[-1]
     assert sorted(last.commands) == [1, 2, 3]

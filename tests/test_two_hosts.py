@@ -209,14 +209,14 @@ def test_the_loop_runs_over_udp_between_two_hosts_and_survives_a_cut_link(
         ctrl.start(["mpc", "soft_sensor"])
         cell.start(["recorder", "plant"])
         # Mid-cycle: the controller has just answered wait 1 of the second part.
-        answered = f"{PRESS}-000002 wait 1:"
+        answered = "-000002 wait 1:"
         assert ctrl.wait_for_output("mpc", answered, 90.0), ctrl.processes["mpc"].output()
         two_hosts.set_link(False)
         timeline["cut_s"] = time.monotonic() - t0
         shm = {name: _shared_memory_maps(proc.pid)
                for graph in (cell, ctrl) for name, proc in graph.processes.items()}
         # The press finishes that part alone and starts the next one; then the link returns.
-        assert cell.wait_for_output("plant", f"{PRESS}-000003:", 60.0), \
+        assert cell.wait_for_output("plant", "-000003:", 60.0), \
             cell.processes["plant"].output()
         two_hosts.set_link(True)
         restored_ns = time.time_ns()
@@ -236,7 +236,8 @@ def test_the_loop_runs_over_udp_between_two_hosts_and_survives_a_cut_link(
 
     messages = list(bag_messages(tmp_path / "bag"))  # recorded in the cell
     cycles = list(run_report.read_run(iter(messages))[f"/{PRESS}"].cycles.values())
-    assert [c.workpiece_id for c in cycles] == [f"{PRESS}-{n:06d}" for n in range(1, 6)]
+    assert [c.workpiece_id.split("-")[-1] for c in cycles] == [f"{n:06d}" for n in range(1, 6)]
+    assert all(c.workpiece_id.startswith(f"{PRESS}-") for c in cycles)
     assert all(c.quenched and not c.aborted for c in cycles)
     missing = {c.workpiece_id: _check_safe(c) for c in cycles}  # never an unsafe wait
     # Before the cut: a whole cycle across the link, three optimized commands applied.
@@ -245,9 +246,9 @@ def test_the_loop_runs_over_udp_between_two_hosts_and_survives_a_cut_link(
     # STROKE_START 3 left after the cut): the last valid plan, or its default.
     assert 3 in missing[cycles[1].workpiece_id], missing
     warnings = _plant_warnings(messages)
-    assert any(f"{PRESS}-000002 wait 3 ran" in w and "no command for wait 3 arrived" in w
+    assert any("-000002 wait 3 ran" in w and "no command for wait 3 arrived" in w
                for w in warnings), warnings
-    assert f"{PRESS}-000002 wait 3 ran" in cell.processes["plant"].output()
+    assert "-000002 wait 3 ran" in cell.processes["plant"].output()
     # After the restore the loop resumes: the last part is fully optimized again.
     assert _optimized_and_applied(cycles[-1]), missing
     # The frames behind the valid contours crossed the link (the soft sensor is on the other

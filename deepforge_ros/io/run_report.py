@@ -180,7 +180,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     for namespace, press in summary["presses"].items():
         lines.append(f"press {namespace}: {press['spec_met']}/{len(press['cycles'])} parts "
                      f"in spec; command latency {_fmt_stats(press['latency_ms'])}")
-        lines.append("  workpiece        waits applied (s)   commanded (s)      "
+        width = max([9, *(len(c["workpiece_id"]) for c in press["cycles"])])
+        lines.append(f"  {'workpiece':<{width}} waits applied (s)   commanded (s)      "
                      "grain A: MPC pred / soft sensor / true (um)  spec  latency (ms)")
         for c in press["cycles"]:
             applied = "/".join(_fmt(w) for w in c["waits_applied_s"])
@@ -188,7 +189,7 @@ def format_summary(summary: dict[str, Any]) -> str:
             mpc = next((v for v in reversed(c["mpc_predicted_max_grain_a_um"]) if v is not None),
                        None)  # the last decision's prediction of the final field
             lines.append(
-                f"  {c['workpiece_id']:<16} {applied:<19} {commanded:<18} "
+                f"  {c['workpiece_id']:<{width}} {applied:<19} {commanded:<18} "
                 f"{_fmt(mpc, 1):>6} / {_fmt(c.get('predicted_max_grain_a_um'), 1):>6} / "
                 f"{_fmt(c.get('true_max_grain_a_um'), 1):>6}              "
                 f"{'met ' if c.get('spec_met') else 'MISS'}  "
