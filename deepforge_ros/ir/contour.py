@@ -436,6 +436,14 @@ def _paste(part: BoolArray, top: int, left: int, shape: tuple[int, int], r0: int
     return out
 
 
+def _fill_holes(mask: BoolArray) -> BoolArray:
+    """``scipy.ndimage.binary_fill_holes`` (holes: background not 4-connected to the border),
+    by labelling the background once instead of dilating from the border: twice as fast."""
+    labels, _ = ndimage.label(~mask)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return ~np.isin(labels, border[border > 0])
+
+
 def _edge_level(t_out: FloatArray, t_in: FloatArray, lam: float | None) -> FloatArray:
     """Temperature at which the blurred radiance is halfway between outside and inside."""
     half = 0.5 * (radiance_relative(t_out, lam) + radiance_relative(t_in, lam))
@@ -594,6 +602,7 @@ class _SilhouetteModel:
                  se: float, y_range: tuple[float, float]) -> None:
         self.se = se
         self.y_rows, self.w_rows = y_rows, w_rows
+        # Per cap: squared column offsets from the axis, measured edges, up (+1) or down (-1).
         self.caps = ((d_top**2, y_top, 1.0), (d_bottom**2, y_bottom, -1.0))
         self.xi = np.linspace(0.0, 1.0, _PROFILE_SLICES)
         self.dyc_dp = np.stack([1.0 - self.xi, self.xi], axis=1)  # slice centre by (v0, y_top)
@@ -615,8 +624,8 @@ class _SilhouetteModel:
         self.windows = np.arange(inner.size - 1)[:, None] + np.arange(4)  # coefficients
         # Per interval and basis function: the cubic of the value and of the slope in Y.
         slope = np.zeros_like(self.pieces)
-        slope[:, :, :3] = self.pieces[:, :, 1:] * np.arange(1.0, 4.0) * self.inv_width[:, None,
-                                                                                       None]
+        slope[:, :, :3] = self.pieces[:, :, 1:] * np.arange(1.0, 4.0)
+        slope *= self.inv_width[:, None, None]
         self.profile_pieces = np.stack([self.pieces, slope], axis=2)  # (interval, fn, kind, p)
         self.y_rows_scaled = y_rows / se
         self.row_index = np.arange(y_rows.size)
@@ -995,7 +1004,7 @@ def _fit_geometry(
                      asymmetry_px=float(np.sqrt(np.mean((mids - axis) ** 2))))
 
 
-_RING_CHUNK_SAMPLES = 2048  # per block of rings in ``_ring_means``
+_RING_CHUNK_SAMPLES = 4096  # per block of rings in ``_ring_means`` (32 kB arrays)
 
 
 def _ring_means(
@@ -1212,8 +1221,7 @@ def extract_contour(
     r0, c0 = max(top_row - pad, 0), max(left_col - pad, 0)
     win = (slice(r0, top_row + part.shape[0] + pad), slice(c0, left_col + part.shape[1] + pad))
     img = _window(pixels, finite, win)
-    mask = np.asarray(ndimage.binary_fill_holes(_paste(part, top_row, left_col, img.shape, r0,
-                                                       c0)), dtype=bool)
+    mask = _fill_holes(_paste(part, top_row, left_col, img.shape, r0, c0))
     lam = s.wavelength_um
 
     outside = ~ndimage.maximum_filter(mask, size=7)
@@ -1297,7 +1305,7 @@ def estimate_elevation_deg(
     part, top_row, left_col = _segment(pixels, finite, s)
     full = _window(pixels, finite, (slice(None), slice(None)))
     mask_full = _paste(part, top_row, left_col, full.shape, 0, 0)
-    mask = np.asarray(ndimage.binary_fill_holes(mask_full), dtype=bool)
+    mask = _fill_holes(mask_full)
     edges = _silhouette(full, mask, s.wavelength_um)
     el = s.elevation_deg
     for _ in range(iterations):
