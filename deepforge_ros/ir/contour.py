@@ -626,7 +626,9 @@ class _SilhouetteModel:
         slope = np.zeros_like(self.pieces)
         slope[:, :, :3] = self.pieces[:, :, 1:] * np.arange(1.0, 4.0)
         slope *= self.inv_width[:, None, None]
-        self.profile_pieces = np.stack([self.pieces, slope], axis=2)  # (interval, fn, kind, p)
+        # (interval, kind and power, function): times the 4 coefficients, the two cubics.
+        self.profile_pieces = np.ascontiguousarray(
+            np.stack([self.pieces, slope], axis=2).transpose(0, 2, 3, 1).reshape(-1, 8, 4))
         self.y_rows_scaled = y_rows / se
         self.row_index = np.arange(y_rows.size)
         self.ones = np.ones(max(d_top.size, d_bottom.size))
@@ -663,7 +665,7 @@ class _SilhouetteModel:
                 s: FloatArray) -> tuple[FloatArray, FloatArray]:
         """R and dR/dY at the slices: the cubics of R and of its slope on every interval
         (``profile_pieces``), evaluated together."""
-        cubics = np.einsum("ijkp,ij->ikp", self.profile_pieces, p[2:][self.windows])
+        cubics = (self.profile_pieces @ p[2:][self.windows][:, :, None]).reshape(-1, 2, 4)
         both = _horner(cubics[interval], s[:, None])
         return np.maximum(both[:, 0], 1e-6), both[:, 1]
 
