@@ -68,6 +68,18 @@ def stroke_start(probe: Probe, image: np.ndarray | Image | None, age_s: float = 
     return wp, t
 
 
+def delivered(probe: Probe, image: np.ndarray, age_s: float = 0.0) -> tuple[str, object]:
+    """A stroke start whose frame reached the soft sensor. Best-effort frames can be lost on
+    a loaded host (and just after matching, while the subscriber's side of discovery
+    completes): a lost one shows as 'no IR frame received', so try again, a few times."""
+    for _ in range(5):
+        wp, _ = stroke_start(probe, image, age_s)
+        contour = contour_of(probe, wp)
+        if "no IR frame" not in contour.detail:
+            break
+    return wp, contour
+
+
 def contour_of(probe: Probe, wp: str) -> object:
     return probe.wait_for(topics.SURFACE_TEMPERATURE.name, lambda m: m.workpiece_id == wp)
 
@@ -79,8 +91,7 @@ def command_of(probe: Probe, wp: str, k: int = 1) -> object:
 
 def test_a_good_frame_gives_a_valid_contour_and_an_optimized_command(sensor_graph, frame):
     _, probe = sensor_graph
-    wp, _ = stroke_start(probe, frame)
-    contour = contour_of(probe, wp)
+    wp, contour = delivered(probe, frame)
     assert contour.valid and min(contour.temperature_c) > 900.0
     command = command_of(probe, wp)
     assert not command.fallback and len(command.planned_wait_times_s) == 3
@@ -134,8 +145,7 @@ def test_bad_frames_are_rejected_and_the_controller_falls_back(sensor_graph, fra
 
 def test_stale_and_missing_frames_give_invalid_contours(sensor_graph, frame):
     _, probe = sensor_graph
-    wp, _ = stroke_start(probe, frame, age_s=5.0)
-    stale = contour_of(probe, wp)
+    wp, stale = delivered(probe, frame, age_s=5.0)
     assert not stale.valid and "old" in stale.detail and stale.frame_age_s == pytest.approx(5.0)
     wp, _ = stroke_start(probe, None)
     missing = contour_of(probe, wp)
