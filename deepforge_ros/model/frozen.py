@@ -184,17 +184,18 @@ class FrozenNetwork:
         hs = state[:, :, :h]
         w_step = self._w_step
         dot, add, multiply, subtract, tanh = np.dot, np.add, np.multiply, np.subtract, np.tanh
-        # Python's per-call overhead is most of a step at batch 1: no indexing in the loop.
+        # Python's per-call overhead is most of a step at batch 1: no indexing in the loop, and
+        # the outputs passed positionally (the last argument; keywords cost ~10 % here).
         for row, h_prev, h_next, input_t in zip(state[:-1], hs[:-1], hs[1:], input_n,
                                                 strict=True):
-            dot(row, w_step, out=gates)
-            expit(rz, out=rz)
-            multiply(reset, hidden_n, out=new)
-            add(new, input_t, out=new)
-            tanh(new, out=new)
-            subtract(h_prev, new, out=step)
-            multiply(step, update, out=step)
-            add(new, step, out=h_next)
+            dot(row, w_step, gates)
+            expit(rz, rz)
+            multiply(reset, hidden_n, new)
+            add(new, input_t, new)
+            tanh(new, new)
+            subtract(h_prev, new, step)
+            multiply(step, update, step)
+            add(new, step, h_next)
         return np.ascontiguousarray(hs[1:].transpose(1, 0, 2)).reshape(p, n * h)
 
     def strategy_part(self, strategy: Float32Array) -> Float32Array:
