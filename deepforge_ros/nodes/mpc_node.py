@@ -40,7 +40,7 @@ PARAMS = (
     Param("use_margin", "plan against limit - safety margin"),
     Param("upsetting_time_s", "the press's planned upsetting time per stroke",
           layout.UPSETTING_TIME_S.low, layout.UPSETTING_TIME_S.high),
-    Param("num_threads", "torch threads for the rollouts", 1, 16, read_only=True),
+    Param("num_threads", "BLAS threads for the rollouts", 1, 16, read_only=True),
     Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
 )
 

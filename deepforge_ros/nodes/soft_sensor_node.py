@@ -40,7 +40,7 @@ FRAME_TEMPERATURE_RANGE_C = (-60.0, 2000.0)  # beyond any thermal camera's calib
 PARAMS = (
     Param("checkpoint", "soft sensor checkpoint file; empty = the shipped default model",
           read_only=True),
-    Param("num_threads", "torch threads for inference (1 = deterministic, leaves cores free)",
+    Param("num_threads", "BLAS threads for inference (1 = deterministic, leaves cores free)",
           1, 16, read_only=True),
     Param("raw_scale", "16UC1/mono16 frames: counts per kelvin, C = (raw - raw_offset) / "
           "raw_scale", 1e-6, 1e6),
