@@ -92,3 +92,26 @@ def test_doctor_imports_no_subcommand_module() -> None:
                              capture_output=True, text=True, timeout=60, check=True).stdout
     for name in ("doctor", "simulate", "dataset", "train", "evaluate", "closed-loop"):
         assert name in listing
+
+
+def test_launch_file_names_the_installed_executables_and_nodes() -> None:
+    """The launch packages are not on PyPI, so the launch file cannot run here: check that it
+    compiles and names exactly the package's node executables and contract node names."""
+    import ast
+
+    from deepforge_ros.executables import EXECUTABLES
+    from deepforge_ros.graph import topics
+
+    path = ROOT / "deepforge_ros" / "launch" / "deepforge_sim.launch.py"
+    tree = ast.parse(path.read_text(), filename=str(path))
+    compile(tree, str(path), "exec")
+    calls = [node for node in ast.walk(tree) if isinstance(node, ast.Call)
+             and getattr(node.func, "id", "") == "Node"]
+    found = {}
+    for call in calls:
+        kwargs = {k.arg: k.value for k in call.keywords}
+        assert ast.literal_eval(kwargs["package"]) == PACKAGE
+        found[ast.literal_eval(kwargs["executable"])] = ast.literal_eval(kwargs["name"])
+    nodes = {topics.PLANT_NODE, topics.SOFT_SENSOR_NODE, topics.MPC_NODE, topics.RECORDER_NODE}
+    assert set(found) == {f"{n}_node" for n in nodes} and set(found) <= set(EXECUTABLES)
+    assert all(found[f"{n}_node"] == n for n in nodes)
