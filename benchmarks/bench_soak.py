@@ -86,9 +86,8 @@ def soak(root: Path, cycles: int, rtf: float, env: dict[str, str],
     for node in NODES:
         published.update(published_counts(graph.processes[node].output()))
     messages = list(bag_messages(bag))
-    prefix = f"/{namespace}/"  # bag names are absolute, the nodes count contract names
-    recorded = Counter(m[0][len(prefix):] if m[0].startswith(prefix) else m[0]
-                       for m in messages)
+    # bag names are absolute, the nodes count contract names
+    recorded = Counter((topics.split_name(m[0]) or ("", m[0]))[1] for m in messages)
     presses = run_report.read_run(iter(messages))
     cycle_reports = list(presses[f"/{namespace}"].cycles.values()) if presses else []
     latencies = [[c.latency_ms.get(k) for k in (1, 2, 3)] for c in cycle_reports]

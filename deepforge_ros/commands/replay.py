@@ -89,12 +89,10 @@ class ReplayTopic:
 def retarget(name: str, namespace: str) -> str:
     """The name of a recorded topic in ``namespace``: a contract topic (``<any ns>/press/events``)
     moves into it; absolute contract topics and unknown topics keep their name."""
-    relative = sorted((t.name for t in topics.TOPICS if not t.name.startswith("/")),
-                      key=len, reverse=True)
-    for rel in relative:
-        if name == f"/{rel}" or name.endswith(f"/{rel}"):
-            return topics.resolve(rel, namespace)
-    return name
+    split = topics.split_name(name)
+    if split is None or split[1].startswith("/"):
+        return name
+    return topics.resolve(split[1], namespace)
 
 
 def _matches(selector: str, name: str) -> bool:
@@ -275,13 +273,12 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
     nodes' own logic (``deepforge_ros.graph.rerun``) and diff contours, fields and wait-time
     commands against the recorded ones."""
     from deepforge_ros.graph.rerun import RerunSettings, rerun
-    from deepforge_ros.io.run_report import split_topic
     from deepforge_ros.model.inference import SoftSensor
 
     sensor = SoftSensor.load(args.checkpoint or None)
     settings = RerunSettings(raw_scale=args.raw_scale, raw_offset=args.raw_offset)
-    stream = ((*split_topic(message.topic), decoded, message.log_time_ns)
-              for message, decoded in recorded_inputs(reader))
+    stream = ((*(topics.split_name(message.topic) or ("", message.topic)), decoded,
+               message.log_time_ns) for message, decoded in recorded_inputs(reader))
     result = rerun(stream, sensor, settings)
     result["bag"] = str(reader.path)
     return result

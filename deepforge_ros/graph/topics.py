@@ -90,6 +90,18 @@ def topic_by_name(name: str) -> Topic:
                    f"({', '.join(t.name for t in TOPICS)})")
 
 
+def split_name(name: str) -> tuple[str, str] | None:
+    """(namespace, contract name) of an absolute topic name, e.g. ('/press1', 'press/events')
+    or ('', '/clock'); None for a topic outside the contract. Longest names match first."""
+    for topic in sorted(TOPICS, key=lambda t: len(t.name), reverse=True):
+        if topic.name.startswith("/"):
+            if name == topic.name:
+                return "", topic.name
+        elif name.endswith("/" + topic.name):
+            return name[: -len(topic.name) - 1], topic.name
+    return None
+
+
 def resolve(name: str, namespace: str) -> str:
     """The absolute name of a topic in a namespace ("" or "/" = the root)."""
     if name.startswith("/"):

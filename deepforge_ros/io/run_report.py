@@ -25,17 +25,6 @@ from deepforge_ros.spec import PartSpec, load_spec
 NS = 1_000_000_000
 
 
-def split_topic(name: str) -> tuple[str, str]:
-    """(namespace, contract name) of an absolute topic, e.g. ('/press1', 'press/events')."""
-    for topic in topics.TOPICS:
-        if topic.name.startswith("/"):
-            if name == topic.name:
-                return "", topic.name
-        elif name.endswith("/" + topic.name):
-            return name[: -len(topic.name) - 1], topic.name
-    return "", name
-
-
 @dataclass
 class CycleReport:
     workpiece_id: str
@@ -107,9 +96,10 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]]) -> dict[str, Press
     presses: dict[str, PressReport] = {}
     classes: dict[str, Any] = {}
     for topic_name, type_name, cdr, log_ns in messages:
-        namespace, name = split_topic(topic_name)
-        if name.startswith("/"):
-            continue  # /clock, /diagnostics: shared by every press of the domain
+        split = topics.split_name(topic_name)
+        if split is None or split[1].startswith("/"):
+            continue  # /clock, /diagnostics (shared by every press of the domain), others
+        namespace, name = split
         press = presses.setdefault(namespace, PressReport(namespace))
         press.counts[name] = press.counts.get(name, 0) + 1
         if name not in (topics.PRESS_EVENTS.name, topics.WAIT_TIME_CMD.name,
