@@ -8,6 +8,7 @@ The logic is ``deepforge_ros.graph.estimator.Estimator``; this file only adapts 
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
@@ -63,12 +64,18 @@ PARAMS = (
 )
 
 
+@functools.cache
+def _viridis_lut() -> npt.NDArray[np.uint8]:
+    """256 rgb8 entries of matplotlib's viridis (built once: the import alone takes ~0.3 s)."""
+    from matplotlib import colormaps
+
+    return (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+
+
 def grain_size_rgb(grain_um: npt.NDArray[np.floating], limit_um: float, scale: int = 10
                    ) -> npt.NDArray[np.uint8]:
     """(21, 11) grain size -> (210, 110, 3) rgb8, top of the part up, 0..2x limit on viridis."""
-    from matplotlib import colormaps
-
-    lut = (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+    lut = _viridis_lut()
     index = np.clip(np.asarray(grain_um) / (2.0 * limit_um) * 255.0, 0, 255).astype(np.intp)
     rgb = lut[index[::-1]]
     return np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
