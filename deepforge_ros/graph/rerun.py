@@ -106,9 +106,9 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
         feed(p, p.estimator.poll(now), [])
     for p in presses.values():
         feed(p, p.estimator.poll(float("inf")), [])
-    return {"model_id": predictor.model_id,
-            "presses": {ns or "/": _diff(p) for ns, p in presses.items()},
-            "identical": all(_diff(p)["identical"] for p in presses.values()) and bool(presses)}
+    diffs = {ns or "/": _diff(p) for ns, p in presses.items()}
+    return {"model_id": predictor.model_id, "presses": diffs,
+            "identical": bool(diffs) and all(d["identical"] for d in diffs.values())}
 
 
 def _diff(p: _Press) -> dict[str, Any]:
