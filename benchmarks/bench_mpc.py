@@ -5,9 +5,12 @@ extracted from synthetic IR frames. Writes benchmarks/results/mpc.json.
 
 Both optimizers evaluate candidates with the same factorized soft sensor (shared contour
 encodings within a rollout, grain size in field A only at the last stroke; see
-``deepforge_ros.control.mpc``), one BLAS thread; ``grid_2_threads`` gives the sensor two.
-``grid_torch_reference`` is the grid on the torch path the sensor had before (every candidate
-through ``DeepForgeNet`` in full, one thread): the same decisions, for the speed-up in one run.
+``deepforge_ros.control.mpc``), one BLAS thread. ``grid`` is the grid's bounded search (branch
+and bound on the wait cost, the default), ``grid_exhaustive`` every candidate; ``hot_*`` the
+same decisions with contours 80 K hotter, where no candidate meets the spec and the bounded
+search must evaluate them all (its worst case). ``grid_torch_reference`` is the exhaustive grid
+on the torch path the sensor had before (every candidate through ``DeepForgeNet`` in full):
+the same decisions, for the speed-up in one run.
 
 Run: `source env.sh && python -m benchmarks.bench_mpc [--repeats 20] [--annealing-repeats 3]`.
 """
@@ -37,6 +40,7 @@ RESULTS = Path(__file__).with_name("results") / "mpc.json"
 TARGETS_MS = {1: 100.0, 2: 20.0, 3: 20.0}  # issue targets on this CPU
 TARGET_SPEEDUP = 20.0  # grid vs dual annealing, every decision point
 PAPER_S_PER_DECISION = (1.0, 2.0)
+HOT_OFFSET_K = 80.0  # contours this much hotter: no plan meets the spec (nothing is pruned)
 
 
 def histories() -> list[History]:
@@ -53,6 +57,10 @@ def histories() -> list[History]:
         contours.append(measure_contour(camera, plant, state))
         out.append(History(list(contours), waits[:k], PAPER_CASE.transport_time_s))
     return out
+
+
+def same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return bool(a["waits_s"] == b["waits_s"] and a["cost"] == b["cost"])
 
 
 def time_decisions(mpc: WaitTimeMPC, history: History, repeats: int) -> dict[str, Any]:
@@ -94,29 +102,41 @@ def main() -> None:
     args = parser.parse_args()
     sensor = SoftSensor.load(args.checkpoint)  # one intra-op thread (the default)
     grid = WaitTimeMPC(sensor, MPCSettings(optimizer="grid"))
-    grid_2 = WaitTimeMPC(SoftSensor.load(args.checkpoint, num_threads=2),
-                         MPCSettings(optimizer="grid"))
+    exhaustive = WaitTimeMPC(sensor, MPCSettings(optimizer="grid", grid_pruning=False))
     annealing = WaitTimeMPC(sensor, MPCSettings(optimizer="dual_annealing"))
-    reference = WaitTimeMPC(TorchReference(sensor), MPCSettings(optimizer="grid"))
+    reference = WaitTimeMPC(TorchReference(sensor),
+                            MPCSettings(optimizer="grid", grid_pruning=False))
     torch.set_num_threads(1)
     record: dict[str, Any] = {"machine": describe(), "model_id": sensor.model_id,
                               "case": PAPER_CASE.name, "targets_ms": TARGETS_MS,
-                              "target_speedup": TARGET_SPEEDUP, "decisions": {}}
+                              "target_speedup": TARGET_SPEEDUP,
+                              "hot_case": f"the same contours {HOT_OFFSET_K:+.0f} K: no candidate "
+                                          "meets the spec, the bounded search's worst case",
+                              "decisions": {}}
     for k, history in enumerate(histories(), start=1):
         g = time_decisions(grid, history, args.repeats)
-        g2 = time_decisions(grid_2, history, args.repeats)
+        e = time_decisions(exhaustive, history, args.repeats)
         a = time_decisions(annealing, history, args.annealing_repeats)
         ref = time_decisions(reference, history, max(3, args.repeats // 2))
-        speedup = a["median_ms"] / g["median_ms"]
+        hot = History([None if c is None else c + HOT_OFFSET_K for c in history.contours_c],
+                      list(history.waits_done_s), history.transport_time_s)
+        g_hot = time_decisions(grid, hot, args.repeats)
+        e_hot = time_decisions(exhaustive, hot, args.repeats)
+        speedup = a["median_ms"] / e["median_ms"]
         record["decisions"][k] = {
-            "grid": g, "grid_2_threads": g2, "dual_annealing": a, "grid_torch_reference": ref,
+            "grid": g, "grid_exhaustive": e, "dual_annealing": a,
+            "grid_torch_reference": ref, "hot_grid": g_hot, "hot_grid_exhaustive": e_hot,
+            "speedup_bounded_vs_exhaustive": e["median_ms"] / g["median_ms"],
             "speedup_grid_vs_annealing": speedup,
-            "speedup_grid_vs_torch_reference": ref["median_ms"] / g["median_ms"],
+            "speedup_bounded_grid_vs_annealing": a["median_ms"] / g["median_ms"],
+            "speedup_grid_vs_torch_reference": ref["median_ms"] / e["median_ms"],
             "grid_cost_not_worse": g["cost"] <= a["cost"] + 1e-12,
-            "grid_same_decision_as_torch_reference": g["waits_s"] == ref["waits_s"]
-            and g["cost"] == ref["cost"],
+            "bounded_same_decision_as_exhaustive": same_decision(g, e)
+            and same_decision(g_hot, e_hot),
+            "grid_same_decision_as_torch_reference": same_decision(e, ref),
             "grid_within_target": g["median_ms"] <= TARGETS_MS[k],
-            "grid_2_threads_within_target": g2["median_ms"] <= TARGETS_MS[k],
+            "exhaustive_within_target": e["median_ms"] <= TARGETS_MS[k],
+            "hot_grid_within_target": g_hot["median_ms"] <= TARGETS_MS[k],
             "speedup_within_target": speedup >= TARGET_SPEEDUP,
         }
     record["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)

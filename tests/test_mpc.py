@@ -72,9 +72,47 @@ def test_grid_finds_the_exact_optimum(k: int) -> None:
 
 def test_prefixes_are_predicted_once_per_level() -> None:
     predictor = AnalyticPredictor()
-    WaitTimeMPC(predictor, MPCSettings(spec=SPEC)).plan(history(1))
+    WaitTimeMPC(predictor, MPCSettings(spec=SPEC, grid_pruning=False)).plan(history(1))
     # One batched call per stroke, then the chosen plan's final state once in full.
     assert predictor.calls == [12, 144, 1728, 1]
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+@pytest.mark.parametrize("limit_um", [35.0, 29.0, 27.0, 20.0])
+def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float) -> None:
+    """Branch and bound on the wait cost gives the exhaustive search's plan (waits, cost, final
+    state, predicted contours), from the spec met with the shortest waits (35 um), through
+    longer last waits (29, 27), to met by no candidate (20); it predicts each prefix at most
+    once, and where the spec can be met it evaluates far fewer candidates."""
+    spec = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=limit_um,
+                    safety_margin_um=1.0, wait_cost_weight=0.3)
+    counting = AnalyticPredictor()
+    bounded = WaitTimeMPC(counting, MPCSettings(spec=spec)).plan(history(k))
+    full = WaitTimeMPC(AnalyticPredictor(),
+                       MPCSettings(spec=spec, grid_pruning=False)).plan(history(k))
+    assert not bounded.fallback and not full.fallback, bounded.status
+    assert bounded.wait_times_s == full.wait_times_s
+    assert bounded.cost == full.cost and bounded.violations == full.violations
+    assert bounded.predicted_final is not None and full.predicted_final is not None
+    np.testing.assert_array_equal(bounded.predicted_final, full.predicted_final)
+    for p, q in zip(bounded.predicted_contours_c, full.predicted_contours_c, strict=True):
+        np.testing.assert_array_equal(p, q)
+    assert sum(counting.calls) == bounded.evaluations
+    assert bounded.evaluations <= full.evaluations + 1  # + the chosen plan's full final state
+    assert (bounded.violations > 0) == (limit_um == 20.0)
+    if bounded.violations == 0 and k == 1:
+        assert bounded.evaluations < full.evaluations / 4, bounded.status
+
+
+def test_bounded_grid_search_stops_only_past_ties() -> None:
+    """With no wait cost every candidate's bound is 0: nothing can be cut off, and the
+    lexicographic tie rule still picks the shortest waits."""
+    spec = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=35.0, safety_margin_um=1.0,
+                    wait_cost_weight=0.0)
+    bounded = WaitTimeMPC(AnalyticPredictor(), MPCSettings(spec=spec)).plan(history(2))
+    full = WaitTimeMPC(AnalyticPredictor(),
+                       MPCSettings(spec=spec, grid_pruning=False)).plan(history(2))
+    assert bounded.wait_times_s == full.wait_times_s and bounded.cost == full.cost
 
 
 def test_replaced_settings_take_effect() -> None:
@@ -185,3 +223,24 @@ def test_grid_decisions_equal_the_torch_reference(paper_histories: list[History]
                                                                         contours)
     assert np.array_equal(waits, ref_waits) and best == ref_best
     assert np.array_equal(violations, ref_violations)
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+@pytest.mark.parametrize("offset_c", [-80.0, 0.0, 80.0])
+def test_bounded_grid_search_equals_the_exhaustive_one_on_the_shipped_model(
+        paper_histories: list[History], offset_c: float) -> None:
+    """The paper case's three decisions with the measured contours shifted (80 K hotter: no
+    candidate meets the spec, so nothing is cut off): the bounded search's plan is the
+    exhaustive one."""
+    sensor = SoftSensor.load()
+    bounded = WaitTimeMPC(sensor, MPCSettings())
+    full = WaitTimeMPC(sensor, MPCSettings(grid_pruning=False))
+    for h in paper_histories:
+        shifted = History([c + offset_c for c in h.contours_c], list(h.waits_done_s),
+                          h.transport_time_s)
+        a, b = bounded.plan(shifted), full.plan(shifted)
+        assert not a.fallback and not b.fallback, (a.status, b.status)
+        assert (a.wait_times_s, a.cost, a.violations) == (b.wait_times_s, b.cost, b.violations)
+        assert a.predicted_final is not None and b.predicted_final is not None
+        np.testing.assert_allclose(a.predicted_final, b.predicted_final, rtol=0, atol=1e-4)
+        assert (a.violations > 0) == (offset_c > 0), a.status

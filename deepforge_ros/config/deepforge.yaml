@@ -52,6 +52,7 @@
     checkpoint: ""
     spec_file: ""             # "" = deepforge_ros/config/spec.yaml
     optimizer: grid           # grid | dual_annealing
+    grid_pruning: true        # grid: branch and bound on the wait cost (same plan as exhaustive)
     min_wait_s: 5.0
     max_wait_s: 60.0
     grid_step_s: 5.0

@@ -10,10 +10,19 @@ each predicted state's surface temperatures into the next prediction. The cost i
 with waits normalized to the Table 1 range. Two optimizers:
 
 - ``grid``: the exact optimum over the wait grid (multiples of ``grid_step_s`` within the
-  bounds). Rollouts are evaluated as batches level by level, so a shared prefix (the same
-  wt_k for all its continuations) is predicted once: decision 1 costs 12 + 144 + 1728 network
-  evaluations in three batched calls. Ties go to the shorter waits (lexicographically, current
-  wait first).
+  bounds). Ties go to the shorter waits (lexicographically, current wait first). Two searches
+  with the same result:
+
+  - bounded (``grid_pruning``, the default): branch and bound in the order of the wait cost.
+    The violation count is >= 0, so a candidate's wait cost alone is a lower bound of its J.
+    Candidates are evaluated in batches of rising bound (64, 128, 256, ...), each prefix
+    (wt_k..wt_j) predicted once, when a candidate that continues it is first evaluated; the
+    search stops once the next bound exceeds the best J found. Where the short waits meet the
+    spec (the common case) a first decision evaluates a few dozen of the 1728 candidates;
+    where no candidate meets it, all of them.
+  - exhaustive: every candidate, level by level in three batched calls, a shared prefix
+    predicted once (decision 1: 12 + 144 + 1728 network evaluations). The reference that the
+    bounded search is tested against, and what the benchmark compares it with.
 - ``dual_annealing``: the paper's reference, scipy's dual annealing with the paper's settings,
   waits rounded to the grid inside the objective (memoized on the grid).
 
@@ -54,6 +63,7 @@ FloatArray = npt.NDArray[np.float64]
 ContourFn = Callable[[npt.NDArray[np.floating]], npt.NDArray[np.floating]]
 N = layout.N_STROKES
 LAST_PLANS_KEPT = 8  # workpieces whose last plan is kept (a lost latest contour falls back on it)
+FIRST_BATCH = 64  # the bounded grid search's first batch of candidates; each next one doubles
 
 
 class Predictor(Protocol):
@@ -130,6 +140,7 @@ class MPCSettings:
         wait_bounds_s: smallest and largest wait the controller may command.
         grid_step_s: wait grid (the paper rounds to multiples of 5 s).
         optimizer: "grid" (exact) or "dual_annealing" (the paper's reference).
+        grid_pruning: the grid's bounded search (True) or the exhaustive one (same result).
         fallback_wait_s: the wait applied when no valid plan can be made (the nominal recipe).
         upsetting_times_s: the press's planned upsetting time per stroke (known recipe).
         use_margin: plan against limit - margin (True) or the bare limit.
@@ -141,6 +152,7 @@ class MPCSettings:
     wait_bounds_s: tuple[float, float] = (5.0, 60.0)
     grid_step_s: float = 5.0
     optimizer: str = "grid"
+    grid_pruning: bool = True
     fallback_wait_s: float = 10.0
     upsetting_times_s: tuple[float, float, float] = (0.1, 0.1, 0.1)
     use_margin: bool = True
@@ -414,6 +426,84 @@ class WaitTimeMPC:
         path = [level[best // (len(waits) // len(level))] for level in tree]
         return waits, violations, best, final, path
 
+    def _bounded_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
+                      ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.float32],
+                                 list[npt.NDArray[np.floating]], int]:
+        """The grid's branch and bound: the same optimum as ``_rollout_tree``, evaluating
+        candidates in batches of rising lower bound (their wait cost) until the next bound
+        exceeds the best cost found.
+
+        Candidate i (of g^n, itertools.product order: its grid indices are the base-g digits
+        of i, wt_k first) continues the level-j prefix i // g^(N - j). Returns the candidates'
+        waits (M, n), their violations (M,; NaN where not evaluated), the index of the best, its
+        final state (6, 21, 11), its predicted contours s_k..s_2 and the number of network
+        evaluations made."""
+        k = history.k
+        grid = self._grid_waits
+        g = len(grid)
+        n = N - k + 1
+        waits = grid_combinations(self.settings, n, grid)
+        wait_cost = np.asarray(self._wait_cost(waits), dtype=np.float64)
+        bound = np.round(wait_cost, 12)  # as ``_best`` rounds J: a tie is never cut off
+        order = np.lexsort((*(waits[:, j] for j in range(n - 1, -1, -1)), bound))
+        root = np.stack(contours).astype(np.float32)  # s0..s_{k-1} (k, 32)
+        # Level l = 0..n-2 (stroke k + l): the predicted contour of each of its g^(l+1)
+        # prefixes, filled in when first needed.
+        known = [np.zeros(g ** (lvl + 1), dtype=bool) for lvl in range(n - 1)]
+        level_contours = [np.zeros((g ** (lvl + 1), layout.N_CONTOUR), dtype=np.float32)
+                          for lvl in range(n - 1)]
+
+        def prefix_contours(lvl: int, prefixes: npt.NDArray[np.intp]) -> npt.NDArray[np.float32]:
+            """(P, k + lvl, 32) contours s0..s_{k+lvl-1} of level-lvl prefixes (lvl 0: the root,
+            prefixes ignored)."""
+            rows = [np.broadcast_to(root, (len(prefixes), k, layout.N_CONTOUR))]
+            for up in range(lvl):
+                rows.append(level_contours[up][prefixes // g ** (lvl - 1 - up)][:, None])
+            return np.concatenate(rows, axis=1)
+
+        def prefix_waits(lvl: int, prefixes: npt.NDArray[np.intp]) -> FloatArray:
+            """(P, lvl + 1) waits wt_k..wt_{k+lvl} of level-lvl prefixes."""
+            digits = [(prefixes // g ** (lvl - d)) % g for d in range(lvl + 1)]
+            return grid[np.stack(digits, axis=1)]
+
+        violations = np.full(len(waits), np.nan)
+        evaluations = 0
+        best = -1
+        kept: tuple[Any, npt.NDArray[np.intp]] | None = None  # (hidden, candidates) of best's
+        start, size = 0, FIRST_BATCH
+        while start < len(order):
+            if best >= 0 and bound[order[start]] > round(violations[best] + wait_cost[best], 12):
+                break  # every candidate left costs more than the best
+            batch = order[start:start + size]
+            start, size = start + size, size * 2
+            for lvl in range(n - 1):  # the batch's missing prefixes, level by level
+                prefixes = np.unique(batch // g ** (n - 1 - lvl))
+                todo = prefixes[~known[lvl][prefixes]]
+                if not len(todo):
+                    continue
+                parents = todo // g
+                unique, parent = np.unique(parents, return_inverse=True)
+                _, states = self._level(history, k + lvl, prefix_contours(lvl, unique),
+                                        prefix_waits(lvl, todo), parent, None)
+                level_contours[lvl][todo] = self.contour_from_state(states)
+                known[lvl][todo] = True
+                evaluations += len(todo)
+            unique, parent = np.unique(batch // g, return_inverse=True)
+            hidden, grain = self._level(history, N, prefix_contours(n - 1, unique),
+                                        waits[batch], parent, self._grain_outputs)
+            violations[batch] = np.count_nonzero(grain > self.settings.limit_um, axis=1)
+            evaluations += len(batch)
+            done = np.flatnonzero(~np.isnan(violations))
+            candidate = int(done[self._best(waits[done], violations[done])])
+            if candidate != best:
+                best, kept = candidate, (hidden, batch)
+        assert kept is not None
+        hidden, batch = kept
+        final = np.asarray(self._model.outputs(hidden, None, np.flatnonzero(batch == best)))[0]
+        evaluations += 1
+        path = [level_contours[lvl][best // g ** (n - 1 - lvl)] for lvl in range(n - 1)]
+        return waits, violations, best, final, path, evaluations
+
     # ------------------------------------------------------------------ cost
     def _wait_cost(self, waits: FloatArray) -> float | FloatArray:
         out = self.settings.spec.wait_cost(waits)
@@ -453,10 +543,18 @@ class WaitTimeMPC:
         return self._annealing(history, contours)
 
     def _grid(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
-        waits, violations, best, final, path = self._rollout_tree(history, contours)
-        evaluations = sum(len(self._grid_waits) ** (j + 1) for j in range(waits.shape[1]))
-        return self._make_plan(history.k, waits[best], final, path,
-                               f"optimal over {len(waits)} grid candidates", evaluations,
+        if self.settings.grid_pruning:
+            waits, violations, best, final, path, evaluations = self._bounded_tree(history,
+                                                                                   contours)
+            evaluated = int(np.count_nonzero(~np.isnan(violations)))
+            status = f"optimal over {len(waits)} grid candidates"
+            if evaluated < len(waits):
+                status += f" ({evaluated} evaluated, the rest bounded by their wait cost)"
+        else:
+            waits, violations, best, final, path = self._rollout_tree(history, contours)
+            evaluations = sum(len(self._grid_waits) ** (j + 1) for j in range(waits.shape[1]))
+            status = f"optimal over {len(waits)} grid candidates"
+        return self._make_plan(history.k, waits[best], final, path, status, evaluations,
                                float(violations[best]))
 
     def _annealing(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
@@ -489,6 +587,9 @@ class WaitTimeMPC:
                                violations[best])
 
 
-def grid_combinations(settings: MPCSettings, n: int) -> FloatArray:
-    """All n-tuples of grid waits (for tests and the oracle)."""
-    return np.array(list(itertools.product(settings.grid, repeat=n)), dtype=np.float64)
+def grid_combinations(settings: MPCSettings, n: int, grid: FloatArray | None = None
+                      ) -> FloatArray:
+    """All n-tuples of grid waits (M, n) in itertools.product order (wt_k the slowest digit);
+    ``grid``: ``settings.grid`` already computed."""
+    values = settings.grid if grid is None else grid
+    return np.array(list(itertools.product(values, repeat=n)), dtype=np.float64).reshape(-1, n)

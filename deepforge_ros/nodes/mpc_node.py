@@ -30,6 +30,8 @@ PARAMS = (
           read_only=True),
     Param("optimizer", "grid (exact) or dual_annealing (the paper's reference)",
           check=one_of("grid", "dual_annealing")),
+    Param("grid_pruning", "grid: branch and bound on the wait cost (true) or every candidate "
+          "(false); the same plan"),
     Param("min_wait_s", "shortest wait the controller commands", layout.WAIT_TIME_S.low,
           layout.WAIT_TIME_S.high),
     Param("max_wait_s", "longest wait the controller commands", layout.WAIT_TIME_S.low,
@@ -82,6 +84,7 @@ class MPCNode(DeepForgeNode):
         return MPCSettings(spec=spec, wait_bounds_s=(float(v["min_wait_s"]),
                                                      float(v["max_wait_s"])),
                            grid_step_s=float(v["grid_step_s"]), optimizer=str(v["optimizer"]),
+                           grid_pruning=bool(v["grid_pruning"]),
                            fallback_wait_s=float(v["fallback_wait_s"]),
                            upsetting_times_s=(up, up, up),
                            use_margin=bool(v["use_margin"]))
