@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="probability of dropping an earlier contour (default 0.1)")
     parser.add_argument("--lr-schedule", choices=("none", "plateau", "cosine"), default="none",
                         help="learning-rate schedule (default none, the paper's)")
+    parser.add_argument("--channel-weight", action="append", default=[], metavar="NAME=W",
+                        help="weight of one output channel in the MAE loss (default 1 each; "
+                             "repeatable), e.g. recrystallized_fraction=2")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default 1; 2 helps only on an otherwise idle "
                              "2-core machine)")
@@ -39,11 +42,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
+def channel_weights(pairs: list[str]) -> tuple[float, ...]:
+    """``["name=w", ...]`` -> the six loss weights in layout order (unnamed channels 1)."""
+    from deepforge_ros import layout
+
+    weights = dict.fromkeys(layout.CHANNELS, 1.0)
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or name not in weights:
+            raise ValueError(f"--channel-weight {pair!r}: expected NAME=W with NAME one of "
+                             f"{', '.join(layout.CHANNELS)}")
+        try:
+            weights[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--channel-weight {pair!r}: {value!r} is not a number") from None
+    return tuple(weights.values())
+
+
 def run(args: argparse.Namespace) -> int:
     from deepforge_ros.model.train import TrainSettings, history_paths, train
 
     try:
         settings = TrainSettings(
+            loss_weights=channel_weights(args.channel_weight),
             split_seed=args.split_seed, contour_key=args.contour_key,
             contour_mode=args.contour_norm, noise_max_k=args.noise_max,
             p_missing=args.p_missing, lr_schedule=args.lr_schedule, num_threads=args.threads)

@@ -26,6 +26,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from deepforge_ros import layout
 from deepforge_ros.model import evaluate as evaluation
 from deepforge_ros.model.checkpoint import save_checkpoint
 from deepforge_ros.model.data import Augmentation, ContourNorm, Prepared, TensorSet, prepare
@@ -68,6 +69,9 @@ class TrainSettings:
     lr_patience: int = 20  # ... after this many epochs without improvement
     lr_min: float = 1e-5  # floor of plateau and cosine
     num_threads: int = 1  # 2 ran 3x slower than 1 while the other core was busy
+    # Per-channel weights of the MAE (layout.CHANNELS order); all 1 is the paper's plain MAE.
+    # The loss is their weighted mean, so equal weights of any size give the same loss.
+    loss_weights: tuple[float, ...] = (1.0,) * layout.N_CHANNELS
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
@@ -77,10 +81,22 @@ class TrainSettings:
         if self.lr_schedule not in ("none", "plateau", "cosine"):
             raise ValueError(f"unknown lr_schedule {self.lr_schedule!r}")
         object.__setattr__(self, "fractions", tuple(float(f) for f in self.fractions))
+        weights = tuple(float(w) for w in self.loss_weights)
+        if (len(weights) != layout.N_CHANNELS or not all(math.isfinite(w) and w > 0
+                                                          for w in weights)):
+            raise ValueError(f"loss_weights must be {layout.N_CHANNELS} finite values > 0 "
+                             f"({', '.join(layout.CHANNELS)}), got {self.loss_weights}")
+        object.__setattr__(self, "loss_weights", weights)
+
+    def channel_weights(self) -> torch.Tensor:
+        """(6, 1, 1) loss weights scaled to mean 1, to broadcast over (B, 6, 21, 11)."""
+        weights = torch.tensor(self.loss_weights, dtype=torch.float32)
+        return (weights / weights.mean())[:, None, None]
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["fractions"] = list(self.fractions)
+        out["loss_weights"] = list(self.loss_weights)
         return out
 
     def must_match_on_resume(self) -> dict[str, Any]:
@@ -118,8 +134,10 @@ def history_paths(output: Path | str) -> tuple[Path, Path]:
     return stem.with_name(stem.name + ".loss.csv"), stem.with_name(stem.name + ".loss.png")
 
 
-def mean_loss(network: DeepForgeNet, tensors: TensorSet, batch_size: int = 1024) -> float:
-    """MAE on normalized outputs, eval mode, no augmentation."""
+def mean_loss(network: DeepForgeNet, tensors: TensorSet, batch_size: int = 1024,
+              weights: torch.Tensor | None = None) -> float:
+    """The training loss without augmentation, eval mode: MAE on normalized outputs, each
+    channel weighted by ``weights`` ((6, 1, 1), mean 1; None: unweighted)."""
     if len(tensors) == 0:
         return math.nan
     network.eval()
@@ -128,7 +146,8 @@ def mean_loss(network: DeepForgeNet, tensors: TensorSet, batch_size: int = 1024)
         for start in range(0, len(tensors), batch_size):
             stop = start + batch_size
             pred = network(tensors.contours[start:stop], tensors.strategy[start:stop])
-            total += float((pred - tensors.targets[start:stop]).abs().sum())
+            error = (pred - tensors.targets[start:stop]).abs()
+            total += float((error if weights is None else error * weights).sum())
     return total / tensors.targets.numel()
 
 
@@ -285,6 +304,7 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
 
         bar = tqdm(total=settings.epochs, initial=start_epoch, unit="epoch", desc="train")
     n_train = len(train_set)
+    weights = settings.channel_weights()
     for epoch in range(start_epoch, settings.epochs):
         if stopped_early:
             break
@@ -295,12 +315,12 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
             contours = augmentation.apply(train_set.contours[batch],
                                           train_set.contour_present[batch], norm, generator)
             pred = network(contours, train_set.strategy[batch])
-            loss = (pred - train_set.targets[batch]).abs().mean()
+            loss = ((pred - train_set.targets[batch]).abs() * weights).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             total += float(loss.detach()) * len(batch)
-        val_loss = mean_loss(network, val_set)
+        val_loss = mean_loss(network, val_set, weights=weights)
         lr_now = optimizer.param_groups[0]["lr"]
         if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
             scheduler.step(val_loss)
@@ -345,7 +365,7 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
         "parameters": parameter_count(network),
         "n_samples": {name: len(s) for name, s in data.splits.items()},
         "torch_version": str(torch.__version__),
-        "loss": "MAE of min-max normalized outputs",
+        "loss": "MAE of min-max normalized outputs, channels weighted by loss_weights",
         "optimizer": "Adam (fused)",
         "history_final": history[-1] if history else {},
     }
