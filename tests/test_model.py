@@ -232,6 +232,43 @@ def test_resume_equals_uninterrupted_run(dataset_path: Path, prepared: mdata.Pre
               progress=False, prepared=prepared, resume=True)
 
 
+def test_channel_loss_weights(dataset_path: Path, prepared: mdata.Prepared, trained: Path,
+                              tmp_path: Path) -> None:
+    """The weighted loss is the weighted mean of the per-channel MAEs of normalized outputs
+    (equal weights of any size: the plain MAE); a weighted run records its weights, trains
+    differently and cannot resume an unweighted one; bad weights are refused by name."""
+    from deepforge_ros.commands.train import channel_weights
+
+    network, val = load_checkpoint(trained).network, prepared.splits["val"]
+    with torch.inference_mode():
+        error = (network(val.contours, val.strategy) - val.targets).abs()
+    per_channel = error.mean(dim=(0, 2, 3)).double().numpy()
+    weights = (1.0, 1.0, 1.0, 1.0, 4.0, 2.0)
+    weighted = replace(SETTINGS, loss_weights=weights)
+    expected = float((per_channel * np.array(weights)).sum() / sum(weights))
+    assert mean_loss(network, val, weights=weighted.channel_weights()) == pytest.approx(
+        expected, rel=1e-5)
+    assert mean_loss(network, val, weights=replace(
+        SETTINGS, loss_weights=(3.0,) * 6).channel_weights()) == pytest.approx(
+        mean_loss(network, val), rel=1e-6)
+    output = tmp_path / "weighted.pt"
+    result = train(dataset_path, output, epochs=2, seed=0, settings=weighted, progress=False,
+                   prepared=prepared)
+    assert load_checkpoint(output).training["loss_weights"] == list(weights)
+    assert result.model_id != load_checkpoint(trained).model_id
+    train(dataset_path, tmp_path / "plain.pt", epochs=1, seed=0, settings=SETTINGS,
+          progress=False, prepared=prepared)
+    with pytest.raises(ValueError, match=r"other settings.*loss_weights"):
+        train(dataset_path, tmp_path / "plain.pt", epochs=2, seed=0, settings=weighted,
+              progress=False, prepared=prepared, resume=True)
+    with pytest.raises(ValueError, match="loss_weights must be 6"):
+        TrainSettings(loss_weights=(1.0, 1.0, 1.0, 1.0, 0.0, 1.0))
+    assert channel_weights(["recrystallized_fraction=2.5"]) == (1, 1, 1, 1, 2.5, 1)
+    for bad in ("grain=2", "grain_size_um", "ux_mm=fast"):
+        with pytest.raises(ValueError, match="--channel-weight"):
+            channel_weights([bad])
+
+
 # --------------------------------------------------------------------------- checkpoint
 def test_checkpoint_round_trip_and_model_id(trained: Path, tmp_path: Path) -> None:
     ckpt = load_checkpoint(trained)
