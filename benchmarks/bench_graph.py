@@ -98,6 +98,7 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
     latency: dict[int, list[float]] = {1: [], 2: [], 3: []}
     solve_ms: dict[int, list[float]] = {1: [], 2: [], 3: []}
     contour_ms: dict[int, list[float]] = {1: [], 2: [], 3: []}
+    samples: list[dict[str, Any]] = []
     try:
         for r in range(repeats):
             for message in recorded:
@@ -118,10 +119,15 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
                     while key not in arrived and time.monotonic() < deadline:
                         lock.wait(timeout=0.01)
                 if key in arrived:
-                    latency[event.stroke_index].append((arrived[key] - sent) * 1000.0)
+                    total = (arrived[key] - sent) * 1000.0
+                    latency[event.stroke_index].append(total)
                     solve_ms[event.stroke_index].append(solve[key])
-                    if key in contour_at:
-                        contour_ms[event.stroke_index].append((contour_at[key] - sent) * 1e3)
+                    to_contour = (contour_at[key] - sent) * 1e3 if key in contour_at else None
+                    if to_contour is not None:
+                        contour_ms[event.stroke_index].append(to_contour)
+                    samples.append({"k": event.stroke_index, "latency_ms": total,
+                                    "event_to_contour_ms": to_contour,
+                                    "mpc_solve_ms": float(solve[key])})
                 time.sleep(0.05)  # the press forges: the nodes are idle again
     finally:
         node.destroy_node()
@@ -136,6 +142,8 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
         if isinstance(k, int) and solve_ms[k]:
             out[str(k)]["mpc_solve_median_ms"] = float(np.median(solve_ms[k]))
             out[str(k)]["event_to_contour_median_ms"] = float(np.median(contour_ms[k]))
+    # Where the slowest decisions lost their time (contour extraction, solve or the rest).
+    out["slowest"] = sorted(samples, key=lambda x: -x["latency_ms"])[:5]
     return out
 
 

@@ -170,6 +170,8 @@ def test_recorder_records_what_was_published_and_finalizes_on_signal(
     status = deserialize_message(own[-1], DiagnosticArray).status[0]
     values = {kv.key: kv.value for kv in status.values}
     assert values["path"] == str(next(directory.glob("*.mcap")))
+    # Every node's status carries its garbage-collector pauses; the start-up objects are frozen.
+    assert int(values["gc_frozen_objects"]) > 10_000 and float(values["gc_max_pause_ms"]) >= 0
     assert int(values["messages"]) > 0 and int(values["file_bytes"]) > 0
     events = topics.resolve(topics.PRESS_EVENTS.name, namespace)
     # (what it had written when it published that status, which may be before the last event)

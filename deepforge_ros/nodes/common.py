@@ -5,8 +5,10 @@ descriptors (defaults from ``config/deepforge.yaml``, validated at start and on 
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import sys
+import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -129,6 +131,36 @@ class CountingPublisher:
         return getattr(self._publisher, attribute)
 
 
+class GcMonitor:
+    """Pauses of Python's garbage collector in this process (``gc.callbacks``), for
+    /diagnostics: a collection stops every callback of the node while it runs."""
+
+    def __init__(self) -> None:
+        self.collections = 0
+        self.max_pause_ms = 0.0
+        self.total_pause_ms = 0.0
+        self._started = 0.0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, _info: dict[str, int]) -> None:
+        if phase == "start":
+            self._started = time.perf_counter()
+            return
+        pause = (time.perf_counter() - self._started) * 1000.0
+        self.collections += 1
+        self.total_pause_ms += pause
+        self.max_pause_ms = max(self.max_pause_ms, pause)
+
+    def values(self) -> dict[str, Any]:
+        return {"gc_collections": self.collections, "gc_max_pause_ms": f"{self.max_pause_ms:.2f}",
+                "gc_total_pause_ms": f"{self.total_pause_ms:.1f}",
+                "gc_frozen_objects": gc.get_freeze_count()}
+
+    def close(self) -> None:
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._on_gc)
+
+
 class DeepForgeNode(Node):
     """A node with validated parameters and a ``/diagnostics`` publisher."""
 
@@ -150,6 +182,7 @@ class DeepForgeNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.published: Counter[str] = Counter()  # per contract topic, logged at shutdown
         self._diagnostics = self.publisher(topics.DIAGNOSTICS, DiagnosticArray)
+        self.gc = GcMonitor()
 
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
@@ -193,13 +226,14 @@ class DeepForgeNode(Node):
     def diagnose(self, level: int | bytes, message: str, values: dict[str, Any] | None = None,
                  what: str = "") -> None:
         """Publish one status on /diagnostics (name ``<node>: <what>``, hardware id the
-        namespace, i.e. the press)."""
+        namespace, i.e. the press); the garbage collector's pauses are added to ``values``."""
         status = DiagnosticStatus()
         status.level = level if isinstance(level, bytes) else bytes([level])
         status.name = f"{self.get_fully_qualified_name()}{': ' + what if what else ''}"
         status.message = message
         status.hardware_id = self.get_namespace()
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in (values or {}).items()]
+        status.values = [KeyValue(key=k, value=str(v))
+                         for k, v in {**(values or {}), **self.gc.values()}.items()]
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [status]
@@ -209,6 +243,7 @@ class DeepForgeNode(Node):
         """Release resources before the node is destroyed (subclasses finalize files, stop
         threads, then call this). Logs what the node published, one JSON line on stdout, so a
         run can be checked against its bag."""
+        self.gc.close()
         print(f"published {json.dumps(dict(sorted(self.published.items())))}", flush=True)
 
 
@@ -227,6 +262,16 @@ def wants_help(args: Sequence[str] | None) -> bool:
     argv = list(sys.argv if args is None else args)
     ours = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
     return "-h" in ours or "--help" in ours
+
+
+def freeze_startup_objects() -> None:
+    """Move everything allocated at start (rclpy, torch, scipy, the model: ~200 k objects) out of
+    the garbage collector's reach (``gc.freeze``). They live as long as the process, and a full
+    collection that scans them pauses a node for 100-200 ms on this machine: a stroke-start
+    decision caught by one would miss its latency budget. Later objects are collected as
+    usual."""
+    gc.collect()
+    gc.freeze()
 
 
 def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None,
@@ -248,6 +293,7 @@ def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = 
             name = getattr(factory, "__name__", "node")
             print(f"[{name}] cannot start: {type(error).__name__}: {error}", file=sys.stderr)
             return 2
+        freeze_startup_objects()
         with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
             rclpy.spin(node)
     finally:
