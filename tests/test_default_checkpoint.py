@@ -4,8 +4,8 @@ the paper's accuracy on cycles generated fresh here with seeds no training data 
 Errors are in % of the channel's range in the training data (the checkpoint's fixed output
 normalization), noise-free observed contours, all three strokes. The thresholds are the paper's
 Table 4 values times MARGIN = 1.5: a 30-sample set estimates the MAE less precisely than the
-600-sample test split, whose figures the model card reports (deepforge_ros/models/README.md;
-there the recrystallized fraction is at 0.60 % against the paper's 0.5 %)."""
+600-sample test split, whose figures the model card reports (deepforge_ros/models/README.md:
+every channel at or below the paper's value there)."""
 
 from __future__ import annotations
 

@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 7000011436
+    nanoseconds: 5995871417
   starting_time:
-    nanoseconds_since_epoch: 1797150361494834661
-  message_count: 55
+    nanoseconds_since_epoch: 1797156787540046020
+  message_count: 54
   topics_with_message_count:
     - topic_metadata:
         name: /press1/ir_camera/image
@@ -182,7 +182,7 @@ rosbag2_bagfile_information:
               nsec: 854775807
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-      message_count: 18
+      message_count: 17
     - topic_metadata:
         name: /clock
         type: rosgraph_msgs/msg/Clock
@@ -208,15 +208,15 @@ rosbag2_bagfile_information:
   compression_format: ""
   compression_mode: ""
   relative_file_paths:
-    - 20261213T082559Z-dc8a_0.mcap
+    - 20261213T101305Z-98b1_0.mcap
   files:
-    - path: 20261213T082559Z-dc8a_0.mcap
+    - path: 20261213T101305Z-98b1_0.mcap
       starting_time:
-        nanoseconds_since_epoch: 1797150361494834661
+        nanoseconds_since_epoch: 1797156787540046020
       duration:
-        nanoseconds: 7000011436
-      message_count: 55
+        nanoseconds: 5995871417
+      message_count: 54
   custom_data:
     deepforge_ros/namespace: /press1
-    deepforge_ros/run_id: 20261213T082559Z-dc8a
+    deepforge_ros/run_id: 20261213T101305Z-98b1
   ros_distro: jazzy
