@@ -242,5 +242,6 @@ def test_bounded_grid_search_equals_the_exhaustive_one_on_the_shipped_model(
         assert not a.fallback and not b.fallback, (a.status, b.status)
         assert (a.wait_times_s, a.cost, a.violations) == (b.wait_times_s, b.cost, b.violations)
         assert a.predicted_final is not None and b.predicted_final is not None
-        np.testing.assert_allclose(a.predicted_final, b.predicted_final, rtol=0, atol=1e-4)
+        # Batches of other sizes round differently (1e-7 relative).
+        np.testing.assert_allclose(a.predicted_final, b.predicted_final, rtol=1e-6, atol=1e-4)
         assert (a.violations > 0) == (offset_c > 0), a.status

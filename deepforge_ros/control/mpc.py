@@ -63,7 +63,7 @@ FloatArray = npt.NDArray[np.float64]
 ContourFn = Callable[[npt.NDArray[np.floating]], npt.NDArray[np.floating]]
 N = layout.N_STROKES
 LAST_PLANS_KEPT = 8  # workpieces whose last plan is kept (a lost latest contour falls back on it)
-FIRST_BATCH = 64  # the bounded grid search's first batch of candidates; each next one doubles
+FIRST_BATCH = 64  # the bounded grid search's first batch (candidates, whole families); x4 after
 
 
 class Predictor(Protocol):
@@ -433,63 +433,84 @@ class WaitTimeMPC:
         candidates in batches of rising lower bound (their wait cost) until the next bound
         exceeds the best cost found.
 
-        Candidate i (of g^n, itertools.product order: its grid indices are the base-g digits
-        of i, wt_k first) continues the level-j prefix i // g^(N - j). Returns the candidates'
-        waits (M, n), their violations (M,; NaN where not evaluated), the index of the best, its
-        final state (6, 21, 11), its predicted contours s_k..s_2 and the number of network
-        evaluations made."""
+        The unit of work is a family: one prefix and its g continuations by one more wait, the
+        prefix encoded once for all of them (as in ``_rollout_tree``, so that evaluating every
+        family costs what the exhaustive search costs, plus a few more calls). Candidate i (of
+        g^n, in itertools.product order: its grid indices are the base-g digits of i, wt_k
+        first) is child i % g of family i // g; a level-j prefix (wt_k..wt_j) is child of the
+        level-(j-1) family of its own prefix. The families of the last stroke are taken in
+        order of their bound (their cheapest child's wait cost), FIRST_BATCH candidates first
+        and four times as many in each next batch, or at once all those whose bound the best so
+        far does not beat (when no candidate meets the spec: all); a family's ancestors are
+        predicted, family by family, when first needed.
+
+        Returns the candidates' waits (M, n), their violations (M,; NaN where not evaluated),
+        the index of the best, its final state (6, 21, 11), its predicted contours s_k..s_2 and
+        the number of network evaluations made."""
         k = history.k
         grid = self._grid_waits
         g = len(grid)
         n = N - k + 1
         waits = grid_combinations(self.settings, n, grid)
         wait_cost = np.asarray(self._wait_cost(waits), dtype=np.float64)
-        bound = np.round(wait_cost, 12)  # as ``_best`` rounds J: a tie is never cut off
-        order = np.lexsort((*(waits[:, j] for j in range(n - 1, -1, -1)), bound))
+        # A family's bound is its first child's (the shortest last wait), rounded as ``_best``
+        # rounds J so that a tie is never cut off; ties in the bound go lexicographically.
+        family_bound = np.round(wait_cost[::g], 12)
+        order = np.lexsort((*(waits[::g, j] for j in range(n - 2, -1, -1)), family_bound))
         root = np.stack(contours).astype(np.float32)  # s0..s_{k-1} (k, 32)
         # Level l = 0..n-2 (stroke k + l): the predicted contour of each of its g^(l+1)
-        # prefixes, filled in when first needed.
+        # prefixes, filled in family by family when first needed.
         known = [np.zeros(g ** (lvl + 1), dtype=bool) for lvl in range(n - 1)]
         level_contours = [np.zeros((g ** (lvl + 1), layout.N_CONTOUR), dtype=np.float32)
                           for lvl in range(n - 1)]
 
         def prefix_contours(lvl: int, prefixes: npt.NDArray[np.intp]) -> npt.NDArray[np.float32]:
-            """(P, k + lvl, 32) contours s0..s_{k+lvl-1} of level-lvl prefixes (lvl 0: the root,
-            prefixes ignored)."""
+            """(P, k + lvl, 32) contours s0..s_{k+lvl-1} that follow level-(lvl-1) prefixes
+            (lvl 0: the root, whatever ``prefixes`` holds)."""
             rows = [np.broadcast_to(root, (len(prefixes), k, layout.N_CONTOUR))]
             for up in range(lvl):
                 rows.append(level_contours[up][prefixes // g ** (lvl - 1 - up)][:, None])
             return np.concatenate(rows, axis=1)
 
-        def prefix_waits(lvl: int, prefixes: npt.NDArray[np.intp]) -> FloatArray:
+        def children(families: npt.NDArray[np.intp]) -> tuple[npt.NDArray[np.intp],
+                                                               npt.NDArray[np.intp]]:
+            """The children of families (each g of them, in order) and their family's row."""
+            return ((families[:, None] * g + np.arange(g)).reshape(-1),
+                    np.repeat(np.arange(len(families)), g))
+
+        def waits_of(lvl: int, prefixes: npt.NDArray[np.intp]) -> FloatArray:
             """(P, lvl + 1) waits wt_k..wt_{k+lvl} of level-lvl prefixes."""
-            digits = [(prefixes // g ** (lvl - d)) % g for d in range(lvl + 1)]
-            return grid[np.stack(digits, axis=1)]
+            return grid[np.stack([(prefixes // g ** (lvl - d)) % g for d in range(lvl + 1)],
+                                 axis=1)]
 
         violations = np.full(len(waits), np.nan)
         evaluations = 0
         best = -1
         kept: tuple[Any, npt.NDArray[np.intp]] | None = None  # (hidden, candidates) of best's
-        start, size = 0, FIRST_BATCH
+        sorted_bound = family_bound[order]
+        start, size = 0, max(1, -(-FIRST_BATCH // g))
         while start < len(order):
-            if best >= 0 and bound[order[start]] > round(violations[best] + wait_cost[best], 12):
-                break  # every candidate left costs more than the best
-            batch = order[start:start + size]
-            start, size = start + size, size * 2
-            for lvl in range(n - 1):  # the batch's missing prefixes, level by level
-                prefixes = np.unique(batch // g ** (n - 1 - lvl))
-                todo = prefixes[~known[lvl][prefixes]]
-                if not len(todo):
+            if best >= 0:
+                best_cost = round(violations[best] + wait_cost[best], 12)
+                if sorted_bound[start] > best_cost:
+                    break  # every candidate left costs more than the best
+                # Families whose bound the best does not beat must all be evaluated: at once.
+                size = max(size, int(np.searchsorted(sorted_bound, best_cost, "right")) - start)
+            families = order[start:start + size]
+            start, size = start + size, size * 4
+            for lvl in range(n - 1):  # the families' missing ancestors, level by level
+                needed = np.unique(families // g ** (n - 2 - lvl))
+                parents = np.unique(needed[~known[lvl][needed]] // g)
+                if not len(parents):
                     continue
-                parents = todo // g
-                unique, parent = np.unique(parents, return_inverse=True)
-                _, states = self._level(history, k + lvl, prefix_contours(lvl, unique),
-                                        prefix_waits(lvl, todo), parent, None)
-                level_contours[lvl][todo] = self.contour_from_state(states)
-                known[lvl][todo] = True
-                evaluations += len(todo)
-            unique, parent = np.unique(batch // g, return_inverse=True)
-            hidden, grain = self._level(history, N, prefix_contours(n - 1, unique),
+                prefixes, parent = children(parents)
+                _, states = self._level(history, k + lvl, prefix_contours(lvl, parents),
+                                        waits_of(lvl, prefixes), parent, None)
+                level_contours[lvl][prefixes] = self.contour_from_state(states)
+                known[lvl][prefixes] = True
+                evaluations += len(prefixes)
+            batch, parent = children(families)
+            hidden, grain = self._level(history, N, prefix_contours(n - 1, families),
                                         waits[batch], parent, self._grain_outputs)
             violations[batch] = np.count_nonzero(grain > self.settings.limit_um, axis=1)
             evaluations += len(batch)
