@@ -125,7 +125,8 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
                     to_contour = (contour_at[key] - sent) * 1e3 if key in contour_at else None
                     if to_contour is not None:
                         contour_ms[event.stroke_index].append(to_contour)
-                    samples.append({"k": event.stroke_index, "latency_ms": total,
+                    samples.append({"k": event.stroke_index, "workpiece": event.workpiece_id,
+                                    "latency_ms": total,
                                     "event_to_contour_ms": to_contour,
                                     "mpc_solve_ms": float(solve[key])})
                 time.sleep(0.05)  # the press forges: the nodes are idle again

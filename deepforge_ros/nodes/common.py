@@ -139,6 +139,7 @@ class GcMonitor:
         self.collections = 0
         self.max_pause_ms = 0.0
         self.total_pause_ms = 0.0
+        self.frozen_objects = 0  # set once by run_node (``freeze_startup_objects``)
         self._started = 0.0
         gc.callbacks.append(self._on_gc)
 
@@ -154,7 +155,7 @@ class GcMonitor:
     def values(self) -> dict[str, Any]:
         return {"gc_collections": self.collections, "gc_max_pause_ms": f"{self.max_pause_ms:.2f}",
                 "gc_total_pause_ms": f"{self.total_pause_ms:.1f}",
-                "gc_frozen_objects": gc.get_freeze_count()}
+                "gc_frozen_objects": self.frozen_objects}
 
     def close(self) -> None:
         with contextlib.suppress(ValueError):
@@ -264,14 +265,16 @@ def wants_help(args: Sequence[str] | None) -> bool:
     return "-h" in ours or "--help" in ours
 
 
-def freeze_startup_objects() -> None:
+def freeze_startup_objects() -> int:
     """Move everything allocated at start (rclpy, torch, scipy, the model: ~200 k objects) out of
-    the garbage collector's reach (``gc.freeze``). They live as long as the process, and a full
-    collection that scans them pauses a node for 100-200 ms on this machine: a stroke-start
-    decision caught by one would miss its latency budget. Later objects are collected as
-    usual."""
+    the garbage collector's reach (``gc.freeze``) and return how many. They live as long as the
+    process, and a full collection that scans them pauses a node for 100-200 ms on this
+    machine: a stroke-start decision caught by one would miss its latency budget. Later objects
+    are collected as usual. (Counting the frozen objects walks all of them, 20 ms here: done
+    once, not per status.)"""
     gc.collect()
     gc.freeze()
+    return gc.get_freeze_count()
 
 
 def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None,
@@ -293,7 +296,7 @@ def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = 
             name = getattr(factory, "__name__", "node")
             print(f"[{name}] cannot start: {type(error).__name__}: {error}", file=sys.stderr)
             return 2
-        freeze_startup_objects()
+        node.gc.frozen_objects = freeze_startup_objects()
         with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):
             rclpy.spin(node)
     finally:

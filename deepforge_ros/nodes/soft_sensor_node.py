@@ -105,8 +105,11 @@ class SoftSensorNode(DeepForgeNode):
         self.create_timer(0.05, self.on_poll)
         self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
-        warm = np.full((1, 3, layout.N_CONTOUR), 1100.0, dtype=np.float32)  # torch's lazy init
+        # Warm-up: whatever loads lazily would otherwise delay the first cycle's decisions
+        # (the colormap's matplotlib import held a stroke start up by ~100 ms).
+        warm = np.full((1, 3, layout.N_CONTOUR), 1100.0, dtype=np.float32)
         self.sensor.predict(warm, np.full((1, 3, 3), [0.1, 10.0, 0.0], dtype=np.float32))
+        _viridis_lut()
         self.get_logger().info(f"soft sensor ready: model {self.sensor.model_id} "
                                f"({self.sensor.checkpoint.path})")
 
