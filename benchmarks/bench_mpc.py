@@ -10,7 +10,9 @@ and bound on the wait cost, the default), ``grid_exhaustive`` every candidate; `
 same decisions with contours 80 K hotter, where no candidate meets the spec and the bounded
 search must evaluate them all (its worst case). ``grid_torch_reference`` is the exhaustive grid
 on the torch path the sensor had before (every candidate through ``DeepForgeNet`` in full):
-the same decisions, for the speed-up in one run.
+the same decisions, for the speed-up in one run. At each decision point the variants'
+repetitions are interleaved (round-robin, rotating), so that their ratios hold when the load of
+this shared machine drifts.
 
 Run: `source env.sh && python -m benchmarks.bench_mpc [--repeats 20] [--annealing-repeats 3]`.
 """
@@ -63,18 +65,33 @@ def same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return bool(a["waits_s"] == b["waits_s"] and a["cost"] == b["cost"])
 
 
-def time_decisions(mpc: WaitTimeMPC, history: History, repeats: int) -> dict[str, Any]:
-    mpc.plan(history)  # warm-up
-    times, plans = [], []
-    for _ in range(repeats):
-        clock = time.perf_counter()
-        plans.append(mpc.plan(history))
-        times.append((time.perf_counter() - clock) * 1000.0)
-    plan = plans[-1]
-    return {"median_ms": statistics.median(times), "p95_ms": float(np.percentile(times, 95)),
-            "repeats": repeats, "cost": plan.cost, "waits_s": plan.wait_times_s,
-            "violations": plan.violations, "evaluations": plan.evaluations,
-            "status": plan.status}
+def time_decisions(runs: dict[str, tuple[WaitTimeMPC, History, int]]) -> dict[str, Any]:
+    """Median and p95 decision time of each named (controller, history, repeats), interleaved:
+    round r runs every entry that still has repeats left, in an order that rotates with r, so
+    that drifting load on this shared machine hits them alike and their ratios hold."""
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    plans: dict[str, Any] = {}
+    for mpc, history, _ in runs.values():
+        mpc.plan(history)  # warm-up
+    names = list(runs)
+    for r in range(max(repeats for _, _, repeats in runs.values())):
+        shift = r % len(names)
+        for name in names[shift:] + names[:shift]:
+            mpc, history, repeats = runs[name]
+            if r >= repeats:
+                continue
+            clock = time.perf_counter()
+            plans[name] = mpc.plan(history)
+            times[name].append((time.perf_counter() - clock) * 1000.0)
+    out = {}
+    for name, values in times.items():
+        plan = plans[name]
+        out[name] = {"median_ms": statistics.median(values),
+                     "p95_ms": float(np.percentile(values, 95)), "repeats": len(values),
+                     "cost": plan.cost, "waits_s": plan.wait_times_s,
+                     "violations": plan.violations, "evaluations": plan.evaluations,
+                     "status": plan.status}
+    return out
 
 
 class TorchReference:
@@ -114,18 +131,21 @@ def main() -> None:
                                           "meets the spec, the bounded search's worst case",
                               "decisions": {}}
     for k, history in enumerate(histories(), start=1):
-        g = time_decisions(grid, history, args.repeats)
-        e = time_decisions(exhaustive, history, args.repeats)
-        a = time_decisions(annealing, history, args.annealing_repeats)
-        ref = time_decisions(reference, history, max(3, args.repeats // 2))
         hot = History([None if c is None else c + HOT_OFFSET_K for c in history.contours_c],
                       list(history.waits_done_s), history.transport_time_s)
-        g_hot = time_decisions(grid, hot, args.repeats)
-        e_hot = time_decisions(exhaustive, hot, args.repeats)
+        timed = time_decisions({
+            "grid": (grid, history, args.repeats),
+            "grid_exhaustive": (exhaustive, history, args.repeats),
+            "dual_annealing": (annealing, history, args.annealing_repeats),
+            "grid_torch_reference": (reference, history, max(3, args.repeats // 2)),
+            "hot_grid": (grid, hot, args.repeats),
+            "hot_grid_exhaustive": (exhaustive, hot, args.repeats)})
+        g, e, a, ref = (timed[n] for n in ("grid", "grid_exhaustive", "dual_annealing",
+                                           "grid_torch_reference"))
+        g_hot, e_hot = timed["hot_grid"], timed["hot_grid_exhaustive"]
         speedup = a["median_ms"] / e["median_ms"]
         record["decisions"][k] = {
-            "grid": g, "grid_exhaustive": e, "dual_annealing": a,
-            "grid_torch_reference": ref, "hot_grid": g_hot, "hot_grid_exhaustive": e_hot,
+            **timed,
             "speedup_bounded_vs_exhaustive": e["median_ms"] / g["median_ms"],
             "speedup_grid_vs_annealing": speedup,
             "speedup_bounded_grid_vs_annealing": a["median_ms"] / g["median_ms"],

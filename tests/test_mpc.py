@@ -72,9 +72,13 @@ def test_grid_finds_the_exact_optimum(k: int) -> None:
 
 def test_prefixes_are_predicted_once_per_level() -> None:
     predictor = AnalyticPredictor()
-    WaitTimeMPC(predictor, MPCSettings(spec=SPEC, grid_pruning=False)).plan(history(1))
-    # One batched call per stroke, then the chosen plan's final state once in full.
+    plan = WaitTimeMPC(predictor, MPCSettings(spec=SPEC, grid_pruning=False)).plan(history(1))
+    assert predictor.calls == [12, 144, 1728]  # one batched call per stroke
+    # The chosen plan's final state in full only when asked for, once.
+    assert plan.predicted_final is not None and plan.predicted_final is plan.predicted_final
     assert predictor.calls == [12, 144, 1728, 1]
+    assert plan.max_grain_size_um == pytest.approx(
+        float(plan.predicted_final[layout.GRAIN_SIZE][SPEC.mask].max()), abs=1e-4)
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
@@ -91,14 +95,14 @@ def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float) 
     full = WaitTimeMPC(AnalyticPredictor(),
                        MPCSettings(spec=spec, grid_pruning=False)).plan(history(k))
     assert not bounded.fallback and not full.fallback, bounded.status
+    assert sum(counting.calls) == bounded.evaluations <= full.evaluations
     assert bounded.wait_times_s == full.wait_times_s
     assert bounded.cost == full.cost and bounded.violations == full.violations
+    assert bounded.max_grain_size_um == full.max_grain_size_um
     assert bounded.predicted_final is not None and full.predicted_final is not None
     np.testing.assert_array_equal(bounded.predicted_final, full.predicted_final)
     for p, q in zip(bounded.predicted_contours_c, full.predicted_contours_c, strict=True):
         np.testing.assert_array_equal(p, q)
-    assert sum(counting.calls) == bounded.evaluations
-    assert bounded.evaluations <= full.evaluations + 1  # + the chosen plan's full final state
     assert (bounded.violations > 0) == (limit_um == 20.0)
     if bounded.violations == 0 and k == 1:
         assert bounded.evaluations < full.evaluations / 4, bounded.status

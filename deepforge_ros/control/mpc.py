@@ -43,6 +43,7 @@ by the contour the previous plan predicted for it, when there is one (documented
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import time
@@ -227,7 +228,6 @@ class Plan:
 
     stroke_index: int
     wait_times_s: list[float]  # wt_k..wt_3; the first is the one to apply now
-    predicted_final: npt.NDArray[np.float32] | None  # (6, 21, 11) predicted y_3
     # The predicted contours s_k..s_2 that the plan's later predictions were fed (none at
     # decision 3: s_3 feeds no prediction, so it is not computed).
     predicted_contours_c: list[npt.NDArray[np.floating]]
@@ -240,6 +240,15 @@ class Plan:
     status: str
     fallback: bool = False
     evaluations: int = 0
+    final_state: Callable[[], npt.NDArray[np.float32]] | None = field(
+        default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def predicted_final(self) -> npt.NDArray[np.float32] | None:
+        """(6, 21, 11) predicted y_3 of the plan (None for a fallback plan), computed on first
+        access: a decision itself needs only the grain size in field A, which ``violations``
+        and ``max_grain_size_um`` already hold, so it does not pay for the other outputs."""
+        return None if self.final_state is None else self.final_state()
 
 
 class WaitTimeMPC:
@@ -292,7 +301,7 @@ class WaitTimeMPC:
 
     def fallback_plan(self, k: int, reason: str) -> Plan:
         waits = [self.settings.fallback_wait_s] * (N - k + 1)
-        return Plan(stroke_index=k, wait_times_s=waits, predicted_final=None,
+        return Plan(stroke_index=k, wait_times_s=waits,
                     predicted_contours_c=[], cost=math.nan, violations=math.nan,
                     wait_cost=float(self._wait_cost(np.array(waits))), max_grain_size_um=math.nan,
                     solve_time_ms=0.0, optimizer=self.settings.optimizer,
@@ -304,8 +313,9 @@ class WaitTimeMPC:
         contours, _ = self._checked_contours(history)
         remaining = np.asarray(waits, dtype=np.float64)[None]
         finals, predicted = self._rollout(history, contours, remaining)
-        return self._make_plan(history.k, remaining[0], finals[0],
-                               [p[0] for p in predicted], "evaluated", 1)
+        final = finals[0]
+        return self._make_plan(history.k, remaining[0], self._field_a_grain(final),
+                               lambda: final, [p[0] for p in predicted], "evaluated", 1)
 
     # ------------------------------------------------------------------ checks
     def _checked_contours(self, history: History
@@ -358,16 +368,16 @@ class WaitTimeMPC:
 
     def _level(self, history: History, j: int, contours_c: npt.NDArray[np.float32],
                waits: FloatArray, parent: npt.NDArray[np.intp],
-               outputs: npt.NDArray[np.intp] | None) -> tuple[Any, npt.NDArray[np.float32]]:
+               outputs: npt.NDArray[np.intp] | None) -> npt.NDArray[np.float32]:
         """One stroke j of a rollout: P prefixes with their contours s0..s_{j-1} (P, j, 32),
         M candidates with their waits wt_k..wt_j (M, j - k + 1), candidate i continuing prefix
-        ``parent[i]``. Returns the candidates' hidden state and their predicted y_j
-        (M, 6, 21, 11), or (M, n) of ``outputs``."""
+        ``parent[i]``. Returns the candidates' predicted y_j (M, 6, 21, 11), or (M, n) of
+        ``outputs``."""
         pad = np.zeros((len(waits), N - j))
         rows = decision_rows(j, self._rows(history, np.concatenate([waits, pad], axis=1)))
         encoding = self._model.encode(decision_contours(j, contours_c))
-        hidden = self._model.hidden(encoding, rows, parent)
-        return hidden, np.asarray(self._model.outputs(hidden, outputs))
+        return np.asarray(self._model.outputs(self._model.hidden(encoding, rows, parent),
+                                              outputs))
 
     def _rollout(self, history: History, contours: list[npt.NDArray[np.float32]],
                  remaining: FloatArray, final_outputs: npt.NDArray[np.intp] | None = None
@@ -382,21 +392,21 @@ class WaitTimeMPC:
         each = np.arange(m)
         predicted: list[npt.NDArray[np.floating]] = []
         for j in range(k, N):
-            _, states = self._level(history, j, seq, remaining[:, :j - k + 1], each, None)
+            states = self._level(history, j, seq, remaining[:, :j - k + 1], each, None)
             contour = np.asarray(self.contour_from_state(states), dtype=np.float32)
             predicted.append(contour)
             seq = np.concatenate([seq, contour[:, None]], axis=1)
-        _, final = self._level(history, N, seq, remaining, each, final_outputs)
+        final = self._level(history, N, seq, remaining, each, final_outputs)
         return final, predicted
 
     def _rollout_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
-                      ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.float32],
+                      ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.floating],
                                  list[npt.NDArray[np.floating]]]:
         """All grid combinations, level by level: a prefix is predicted once for all of its
         continuations, and its contours are encoded once for all of them.
 
         Returns the candidates' waits (M, n), their violations (M,), the index of the best
-        (``_best``), its final state (6, 21, 11) and its predicted contours s_k..s_2."""
+        (``_best``), its grain size in field A and its predicted contours s_k..s_2."""
         k = history.k
         grid = self._grid_waits
         g = len(grid)
@@ -412,22 +422,20 @@ class WaitTimeMPC:
         tree: list[npt.NDArray[np.floating]] = []  # per stroke j < N: each candidate's s_j
         for j in range(k, N):
             waits, parent = expand(waits)
-            _, states = self._level(history, j, seq, waits, parent, None)
+            states = self._level(history, j, seq, waits, parent, None)
             contour = np.asarray(self.contour_from_state(states), dtype=np.float32)
             seq = np.concatenate([seq[parent], contour[:, None]], axis=1)
             tree.append(contour)
         # The last stroke: only the grain size in field A, no contour.
         waits, parent = expand(waits)
-        hidden, grain = self._level(history, N, seq, waits, parent, self._grain_outputs)
+        grain = self._level(history, N, seq, waits, parent, self._grain_outputs)
         violations = np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
         best = self._best(waits, violations)
-        # The chosen plan's final state in full: its output layer from the kept hidden state.
-        final = np.asarray(self._model.outputs(hidden, None, [best]))[0]
         path = [level[best // (len(waits) // len(level))] for level in tree]
-        return waits, violations, best, final, path
+        return waits, violations, best, grain[best], path
 
     def _bounded_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
-                      ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.float32],
+                      ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.floating],
                                  list[npt.NDArray[np.floating]], int]:
         """The grid's branch and bound: the same optimum as ``_rollout_tree``, evaluating
         candidates in batches of rising lower bound (their wait cost) until the next bound
@@ -445,7 +453,7 @@ class WaitTimeMPC:
         predicted, family by family, when first needed.
 
         Returns the candidates' waits (M, n), their violations (M,; NaN where not evaluated),
-        the index of the best, its final state (6, 21, 11), its predicted contours s_k..s_2 and
+        the index of the best, its grain size in field A, its predicted contours s_k..s_2 and
         the number of network evaluations made."""
         k = history.k
         grid = self._grid_waits
@@ -486,7 +494,7 @@ class WaitTimeMPC:
         violations = np.full(len(waits), np.nan)
         evaluations = 0
         best = -1
-        kept: tuple[Any, npt.NDArray[np.intp]] | None = None  # (hidden, candidates) of best's
+        best_grain = np.zeros(0)
         sorted_bound = family_bound[order]
         start, size = 0, max(1, -(-FIRST_BATCH // g))
         while start < len(order):
@@ -504,35 +512,28 @@ class WaitTimeMPC:
                 if not len(parents):
                     continue
                 prefixes, parent = children(parents)
-                _, states = self._level(history, k + lvl, prefix_contours(lvl, parents),
-                                        waits_of(lvl, prefixes), parent, None)
+                states = self._level(history, k + lvl, prefix_contours(lvl, parents),
+                                     waits_of(lvl, prefixes), parent, None)
                 level_contours[lvl][prefixes] = self.contour_from_state(states)
                 known[lvl][prefixes] = True
                 evaluations += len(prefixes)
             batch, parent = children(families)
-            hidden, grain = self._level(history, N, prefix_contours(n - 1, families),
-                                        waits[batch], parent, self._grain_outputs)
+            grain = self._level(history, N, prefix_contours(n - 1, families),
+                                waits[batch], parent, self._grain_outputs)
             violations[batch] = np.count_nonzero(grain > self.settings.limit_um, axis=1)
             evaluations += len(batch)
             done = np.flatnonzero(~np.isnan(violations))
             candidate = int(done[self._best(waits[done], violations[done])])
             if candidate != best:
-                best, kept = candidate, (hidden, batch)
-        assert kept is not None
-        hidden, batch = kept
-        final = np.asarray(self._model.outputs(hidden, None, np.flatnonzero(batch == best)))[0]
-        evaluations += 1
+                best = candidate
+                best_grain = grain[int(np.flatnonzero(batch == best)[0])]
         path = [level_contours[lvl][best // g ** (n - 1 - lvl)] for lvl in range(n - 1)]
-        return waits, violations, best, final, path, evaluations
+        return waits, violations, best, best_grain, path, evaluations
 
     # ------------------------------------------------------------------ cost
     def _wait_cost(self, waits: FloatArray) -> float | FloatArray:
         out = self.settings.spec.wait_cost(waits)
         return float(out) if np.ndim(out) == 0 else out
-
-    def _violations(self, finals: npt.NDArray[np.floating]) -> FloatArray:
-        grain = finals[:, layout.GRAIN_SIZE][:, self._mask]
-        return np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
 
     def _best(self, waits: FloatArray, violations: FloatArray) -> int:
         """Index of the exact minimum of J; ties to shorter waits: lexicographic on
@@ -542,20 +543,36 @@ class WaitTimeMPC:
                             np.round(cost, 12)))
         return int(order[0])
 
-    def _make_plan(self, k: int, waits: FloatArray, final: npt.NDArray[np.float32],
+    def _field_a_grain(self, state: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+        """The grain sizes in field A of a (6, 21, 11) state, in ``_grain_outputs`` order."""
+        return state.reshape(-1)[self._grain_outputs]
+
+    def _final_state(self, history: History, contours: list[npt.NDArray[np.floating]],
+                     waits: FloatArray) -> Callable[[], npt.NDArray[np.float32]]:
+        """The plan's y_3 in full, to compute when asked: one prediction from its contours
+        s0..s2 (measured, then predicted) and its waits, with the rows as they are now."""
+        seq = np.stack([np.asarray(c, dtype=np.float32) for c in contours])[None]
+        rows = decision_rows(N, self._rows(history, np.asarray(waits, dtype=np.float64)[None]))
+        window = decision_contours(N, seq)
+        model = self._model
+        return lambda: np.asarray(model.outputs(
+            model.hidden(model.encode(window), rows, np.zeros(1, dtype=np.intp)), None))[0]
+
+    def _make_plan(self, k: int, waits: FloatArray, grain_a: npt.NDArray[np.floating],
+                   final_state: Callable[[], npt.NDArray[np.float32]],
                    contours: list[npt.NDArray[np.floating]], status: str,
                    evaluations: int, violations: float | None = None) -> Plan:
-        """``violations``: the count the optimizer ranked the plan by (default: counted on
-        ``final``; the two differ only if a node lies within float rounding of the limit)."""
+        """``grain_a``: the plan's predicted grain sizes in field A; ``violations``: the count
+        the optimizer ranked the plan by (default: counted on ``grain_a``)."""
         if violations is None:
-            violations = float(self._violations(final[None])[0])
+            violations = float(np.count_nonzero(grain_a > self.settings.limit_um))
         wait_cost = float(self._wait_cost(waits))
         return Plan(stroke_index=k, wait_times_s=[float(w) for w in waits],
-                    predicted_final=final, predicted_contours_c=contours,
+                    predicted_contours_c=contours,
                     cost=violations + wait_cost, violations=violations, wait_cost=wait_cost,
-                    max_grain_size_um=float(final[layout.GRAIN_SIZE][self._mask].max()),
+                    max_grain_size_um=float(np.max(grain_a)),
                     solve_time_ms=0.0, optimizer=self.settings.optimizer, status=status,
-                    evaluations=evaluations)
+                    evaluations=evaluations, final_state=final_state)
 
     # ------------------------------------------------------------------ optimizers
     def _optimize(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
@@ -565,18 +582,19 @@ class WaitTimeMPC:
 
     def _grid(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
         if self.settings.grid_pruning:
-            waits, violations, best, final, path, evaluations = self._bounded_tree(history,
-                                                                                   contours)
+            waits, violations, best, grain_a, path, evaluations = self._bounded_tree(
+                history, contours)
             evaluated = int(np.count_nonzero(~np.isnan(violations)))
             status = f"optimal over {len(waits)} grid candidates"
             if evaluated < len(waits):
                 status += f" ({evaluated} evaluated, the rest bounded by their wait cost)"
         else:
-            waits, violations, best, final, path = self._rollout_tree(history, contours)
+            waits, violations, best, grain_a, path = self._rollout_tree(history, contours)
             evaluations = sum(len(self._grid_waits) ** (j + 1) for j in range(waits.shape[1]))
             status = f"optimal over {len(waits)} grid candidates"
-        return self._make_plan(history.k, waits[best], final, path, status, evaluations,
-                               float(violations[best]))
+        final_state = self._final_state(history, [*contours, *path], waits[best])
+        return self._make_plan(history.k, waits[best], grain_a, final_state, path, status,
+                               evaluations, float(violations[best]))
 
     def _annealing(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
         s = self.settings
@@ -601,8 +619,11 @@ class WaitTimeMPC:
                                 maxfun=s.maxfun, initial_temp=s.initial_temp, visit=s.visit,
                                 accept=s.accept, seed=s.seed)
         best = min(cache, key=lambda key: (round(cache[key], 12), key))
-        finals, predicted = self._rollout(history, contours, np.array([best]))
-        return self._make_plan(history.k, np.array(best), finals[0], [p[0] for p in predicted],
+        grain, predicted = self._rollout(history, contours, np.array([best]),
+                                         self._grain_outputs)
+        path = [p[0] for p in predicted]
+        final_state = self._final_state(history, [*contours, *path], np.array(best))
+        return self._make_plan(history.k, np.array(best), grain[0], final_state, path,
                                f"dual annealing: {result.message} ({calls} calls, "
                                f"{len(cache)} distinct grid points)", len(cache),
                                violations[best])
