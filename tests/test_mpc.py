@@ -16,6 +16,7 @@ import torch
 from benchmarks.bench_mpc import TorchReference, histories
 from deepforge_ros import layout
 from deepforge_ros.control import History, MPCSettings, WaitTimeMPC
+from deepforge_ros.control import mpc as mpc_module
 from deepforge_ros.control.mpc import grid_combinations
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.spec import PartSpec
@@ -83,13 +84,15 @@ def test_prefixes_are_predicted_once_per_level() -> None:
 
 @pytest.mark.parametrize("k", [1, 2, 3])
 @pytest.mark.parametrize("limit_um", [35.0, 29.0, 27.0, 20.0])
-def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float) -> None:
+def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """Branch and bound on the wait cost gives the exhaustive search's plan (waits, cost, final
     state, predicted contours), from the spec met with the shortest waits (35 um), through
     longer last waits (29, 27), to met by no candidate (20); it predicts each prefix at most
     once, and where the spec can be met it evaluates far fewer candidates."""
     spec = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=limit_um,
                     safety_margin_um=1.0, wait_cost_weight=0.3)
+    monkeypatch.setattr(mpc_module, "BOUNDED_MIN_CANDIDATES", 1)  # decisions 2, 3 bounded too
     counting = AnalyticPredictor()
     bounded = WaitTimeMPC(counting, MPCSettings(spec=spec)).plan(history(k))
     full = WaitTimeMPC(AnalyticPredictor(),
@@ -108,14 +111,23 @@ def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float) 
         assert bounded.evaluations < full.evaluations / 4, bounded.status
 
 
+def test_only_large_trees_are_searched_in_bounded_batches() -> None:
+    """Decision 1 (1728 candidates) is bounded; decisions 2 and 3 (144, 12) go in one batch."""
+    mpc = WaitTimeMPC(AnalyticPredictor(), MPCSettings(spec=SPEC))
+    assert "evaluated, the rest bounded" in mpc.plan(history(1)).status
+    for k in (2, 3):
+        plan = mpc.plan(history(k))
+        assert plan.status == f"optimal over {12 ** (4 - k)} grid candidates", plan.status
+
+
 def test_bounded_grid_search_stops_only_past_ties() -> None:
     """With no wait cost every candidate's bound is 0: nothing can be cut off, and the
     lexicographic tie rule still picks the shortest waits."""
     spec = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=35.0, safety_margin_um=1.0,
                     wait_cost_weight=0.0)
-    bounded = WaitTimeMPC(AnalyticPredictor(), MPCSettings(spec=spec)).plan(history(2))
+    bounded = WaitTimeMPC(AnalyticPredictor(), MPCSettings(spec=spec)).plan(history(1))
     full = WaitTimeMPC(AnalyticPredictor(),
-                       MPCSettings(spec=spec, grid_pruning=False)).plan(history(2))
+                       MPCSettings(spec=spec, grid_pruning=False)).plan(history(1))
     assert bounded.wait_times_s == full.wait_times_s and bounded.cost == full.cost
 
 

@@ -13,13 +13,16 @@ with waits normalized to the Table 1 range. Two optimizers:
   bounds). Ties go to the shorter waits (lexicographically, current wait first). Two searches
   with the same result:
 
-  - bounded (``grid_pruning``, the default): branch and bound in the order of the wait cost.
+  - bounded (``grid_pruning``, the default, for trees of at least BOUNDED_MIN_CANDIDATES, i.e.
+    decision 1): branch and bound in the order of the wait cost.
     The violation count is >= 0, so a candidate's wait cost alone is a lower bound of its J.
-    Candidates are evaluated in batches of rising bound (64, 128, 256, ...), each prefix
-    (wt_k..wt_j) predicted once, when a candidate that continues it is first evaluated; the
-    search stops once the next bound exceeds the best J found. Where the short waits meet the
-    spec (the common case) a first decision evaluates a few dozen of the 1728 candidates;
-    where no candidate meets it, all of them.
+    Candidates are evaluated in batches of rising bound (whole families: a prefix and its g
+    continuations; 72 candidates first, then four times as many), each prefix (wt_k..wt_j)
+    predicted once, when a candidate that continues it is first evaluated; the search stops
+    once the next bound exceeds the best J found. Where the short waits meet the spec (the
+    common case) a first decision evaluates 72 of the 1728 candidates (120 network
+    evaluations); where no candidate meets it, all of them, within 10 % of the exhaustive
+    search's time.
   - exhaustive: every candidate, level by level in three batched calls, a shared prefix
     predicted once (decision 1: 12 + 144 + 1728 network evaluations). The reference that the
     bounded search is tested against, and what the benchmark compares it with.
@@ -65,6 +68,10 @@ ContourFn = Callable[[npt.NDArray[np.floating]], npt.NDArray[np.floating]]
 N = layout.N_STROKES
 LAST_PLANS_KEPT = 8  # workpieces whose last plan is kept (a lost latest contour falls back on it)
 FIRST_BATCH = 64  # the bounded grid search's first batch (candidates, whole families); x4 after
+# Smaller trees are searched in one batch: at 144 candidates (decision 2 on the 5 s grid) the
+# bounded search saved 2 ms where the short waits meet the spec and cost 2.5 ms where nothing
+# does (its extra batch), the case that sets the latency's tail.
+BOUNDED_MIN_CANDIDATES = 256
 
 
 class Predictor(Protocol):
@@ -141,7 +148,8 @@ class MPCSettings:
         wait_bounds_s: smallest and largest wait the controller may command.
         grid_step_s: wait grid (the paper rounds to multiples of 5 s).
         optimizer: "grid" (exact) or "dual_annealing" (the paper's reference).
-        grid_pruning: the grid's bounded search (True) or the exhaustive one (same result).
+        grid_pruning: the grid's bounded search (True; for trees of at least
+            BOUNDED_MIN_CANDIDATES) or the exhaustive one (same result).
         fallback_wait_s: the wait applied when no valid plan can be made (the nominal recipe).
         upsetting_times_s: the press's planned upsetting time per stroke (known recipe).
         use_margin: plan against limit - margin (True) or the bare limit.
@@ -581,7 +589,8 @@ class WaitTimeMPC:
         return self._annealing(history, contours)
 
     def _grid(self, history: History, contours: list[npt.NDArray[np.float32]]) -> Plan:
-        if self.settings.grid_pruning:
+        candidates = len(self._grid_waits) ** (N - history.k + 1)
+        if self.settings.grid_pruning and candidates >= BOUNDED_MIN_CANDIDATES:
             waits, violations, best, grain_a, path, evaluations = self._bounded_tree(
                 history, contours)
             evaluated = int(np.count_nonzero(~np.isnan(violations)))
