@@ -240,10 +240,14 @@ class PlantNode(DeepForgeNode):
                        if space == ns}
             matched = all(pub.get_subscription_count() >= self.count_subscribers(pub.topic_name)
                           for pub in (self.image_pub, self.event_pub, self.truth_pub))
-            # The controller's endpoints exist (created before its warm-up), so its command
-            # publisher is being matched to the recorder while it warms up.
+            # The controller's and the soft sensor's endpoints exist (created before their
+            # warm-up; a node's name is visible before, while it loads its model), so their
+            # publishers are being matched to the recorder while they warm up: a best-effort
+            # topic (the grain-size image) published before that match would not be recorded.
             controller = self.count_publishers(self.command_topic) >= ("mpc" in expected)
-            if set(expected) <= present and matched and controller:
+            sensor = all(self.count_publishers(self.resolve_topic_name(t.name))
+                         >= ("soft_sensor" in expected) for t in topics.SOFT_SENSOR_OUTPUTS)
+            if set(expected) <= present and matched and controller and sensor:
                 time.sleep(0.5)  # let the last matches settle
                 return
             time.sleep(0.05)

@@ -71,6 +71,8 @@ DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIA
 CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", CLOCK_QOS,
               "sim time of the press cell (plant node)")
 
+# What the soft sensor node publishes (the press waits for these publishers before a cycle).
+SOFT_SENSOR_OUTPUTS: tuple[Topic, ...] = (SURFACE_TEMPERATURE, FIELDS, GRAIN_SIZE_IMAGE)
 TOPICS: tuple[Topic, ...] = (IR_IMAGE, PRESS_EVENTS, SURFACE_TEMPERATURE, FIELDS, WAIT_TIME_CMD,
                              GROUND_TRUTH, GRAIN_SIZE_IMAGE, DIAGNOSTICS, CLOCK)
 
