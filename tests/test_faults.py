@@ -16,6 +16,7 @@ from sensor_msgs.msg import Image
 from deepforge_ros.graph import topics
 from deepforge_ros.graph.data import Command, Phase
 from deepforge_ros.launching import NodeGraph, executable
+from tests.frames import billet_frame_s0
 from tests.graph_probe import Probe, S
 
 FALLBACK_WAIT_S = 10.0
@@ -23,13 +24,7 @@ FALLBACK_WAIT_S = 10.0
 
 @pytest.fixture(scope="module")
 def frame() -> np.ndarray:
-    from sim_plant.camera import CameraSettings, IRCamera
-    from sim_plant.process import Plant
-
-    plant = Plant()
-    state = plant.start(1200.0, 10.0)
-    return IRCamera(CameraSettings(noise_sigma_k=1.0), seed=5).render_plant(
-        plant.mesh, state.coords, state.temperature_c)
+    return billet_frame_s0(seed=5)
 
 
 @pytest.fixture(scope="module")

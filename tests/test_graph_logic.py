@@ -19,6 +19,7 @@ from deepforge_ros.graph.press import CommandGate, PressLimits
 from deepforge_ros.ir import extract_contour
 from deepforge_ros.ir.image import ImageDecodeError, decode_temperature_image, encode_raw_counts
 from deepforge_ros.model.inference import SoftSensor, decision_inputs
+from tests.frames import billet_frame_s0
 
 S = 1_000_000_000
 WP = "press1-000001"
@@ -167,13 +168,7 @@ def sensor() -> SoftSensor:
 
 @pytest.fixture(scope="module")
 def frame_s0() -> np.ndarray:
-    from sim_plant.camera import CameraSettings, IRCamera
-    from sim_plant.process import Plant
-
-    plant = Plant()
-    state = plant.start(1200.0, 10.0)
-    return IRCamera(CameraSettings(noise_sigma_k=1.0), seed=3).render_plant(
-        plant.mesh, state.coords, state.temperature_c)
+    return billet_frame_s0(seed=3)
 
 
 def test_estimator_extracts_the_contour_of_the_frame_before_the_stroke(
