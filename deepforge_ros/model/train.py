@@ -198,8 +198,10 @@ def _load_resume(path: Path, settings: TrainSettings, config: NetworkConfig,
     return blob
 
 
-def write_history(output: Path | str, history: list[dict[str, float]]) -> tuple[Path, Path]:
-    """Loss curves as CSV and PNG (log scale) next to the checkpoint."""
+def write_history(output: Path | str, history: list[dict[str, float]],
+                  title: str = "") -> tuple[Path, Path]:
+    """Loss curves as CSV and PNG (log scale) next to the checkpoint; ``title`` above the plot
+    (the channel weights of a weighted loss)."""
     csv_path, png_path = history_paths(output)
     if not history:
         return csv_path, png_path
@@ -217,6 +219,8 @@ def write_history(output: Path | str, history: list[dict[str, float]]) -> tuple[
     ax.axvline(best["epoch"], color="grey", linestyle=":", label=f"best (epoch {best['epoch']})")
     ax.set_xlabel("epoch")
     ax.set_ylabel("MAE of normalized outputs")
+    if title:
+        ax.set_title(title, fontsize=10)
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -371,7 +375,10 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
     }
     model_id = save_checkpoint(output, network, norm, dataset=data.identity, training=training,
                                metrics=metrics)
-    write_history(output, history)
+    weighted = {name: w for name, w in zip(layout.CHANNELS, settings.loss_weights, strict=True)
+                if w != 1.0}
+    write_history(output, history, "loss weights: " + ", ".join(
+        f"{name} x{w:g}" for name, w in weighted.items()) if weighted else "")
     return TrainResult(checkpoint=output, model_id=model_id, best_epoch=best_epoch,
                        best_val_loss=best_val, epochs_run=len(history),
                        stopped_early=stopped_early,
