@@ -632,6 +632,7 @@ class _SilhouetteModel:
         self.y_rows_scaled = y_rows / se
         self.row_index = np.arange(y_rows.size)
         self.ones = np.ones(max(d_top.size, d_bottom.size))
+        self.ones_index = np.arange(self.ones.size)  # column indices of the caps
         self.caps_se_d2 = (se**2 * d_top**2, se**2 * d_bottom**2)
         four = np.arange(4)
         self.pair_offsets = (four[:, None] * self.n_coef + four[None, :]).ravel()  # in J^T J
@@ -673,7 +674,7 @@ class _SilhouetteModel:
         """Residuals at p and what the normal equations need there. Kept for the next call:
         the solver asks for the normal equations where it last evaluated the residuals (and
         only there, so the Jacobian's factors wait for ``normal_equations``)."""
-        if self._state is not None and np.array_equal(self._state.p, p):
+        if self._state is not None and self._state.p.tobytes() == p.tobytes():  # same bits
             return self._state
         yc, interval, s = self._locate(p)
         radius, slope = self._radius(p, interval, s)
@@ -683,7 +684,7 @@ class _SilhouetteModel:
         w2 = self.y_rows_scaled[:, None] - yc / self.se
         np.square(w2, out=w2)
         np.subtract(r2, w2, out=w2)
-        k = np.argmax(w2, axis=1)
+        k = w2.argmax(axis=1)
         w2 = w2[self.row_index, k]
         k[w2 <= 0.0] = 0
         w = np.sqrt(np.maximum(w2, 0.0))
@@ -714,7 +715,9 @@ class _SilhouetteModel:
         for the bottom) that is at least as wide; only the others are searched."""
         order = radius if side > 0 else radius[::-1]
         wider_after = np.maximum.accumulate(order[::-1])[-2::-1]  # widest after each slice
-        keep = np.append(order[:-1] > wider_after, True)
+        keep = np.empty(order.size, dtype=bool)
+        np.greater(order[:-1], wider_after, out=keep[:-1])
+        keep[-1] = True
         cand = np.flatnonzero(keep if side > 0 else keep[::-1])
         q2 = se_r2[cand] - se_d2[:, None]
         valid = q2 >= 0.0
@@ -722,8 +725,8 @@ class _SilhouetteModel:
         np.sqrt(q2, out=q2)
         q2 += side * yc[cand]
         q2[~valid] = -np.inf
-        j = np.argmax(q2, axis=1)
-        rows = np.arange(se_d2.size)
+        j = q2.argmax(axis=1)
+        rows = self.ones_index[:se_d2.size]
         return side * q2[rows, j], np.where(valid[rows, j], cand[j], -1)
 
     def residuals(self, p: FloatArray) -> FloatArray:
