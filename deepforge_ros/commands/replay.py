@@ -38,7 +38,8 @@ from deepforge_ros.io.bag import BagError, BagMessage, BagReader, BagSummary
 DEFAULT_WAIT_FOR_SUBSCRIBERS_S = 5.0
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock's default
 SETTLE_S = 0.2  # after matching: let the subscribers' side of discovery finish too
-ACK_TIMEOUT_S = 5.0  # reliable topics: wait this long for the last messages to be acknowledged
+ACK_TIMEOUT_S = 5.0  # reliable topics: wait at most this long (all together) for the last
+# messages to be acknowledged
 NODE_NAME = "deepforge_replay"
 
 
@@ -213,11 +214,13 @@ def replay(reader: BagReader, plan: Sequence[ReplayTopic], *, rate: float = 1.0,
         except KeyboardInterrupt:
             report.interrupted = True
         report.wall_s = time.monotonic() - start
-        if not report.interrupted:
+        if not report.interrupted:  # one deadline for all: a subscriber that left never acks
+            deadline = time.monotonic() + ACK_TIMEOUT_S
             for topic in plan:
                 if topic.qos.reliability == "reliable":
+                    left = max(deadline - time.monotonic(), 0.0)
                     publishers[topic.recorded].wait_for_all_acked(
-                        Duration(seconds=ACK_TIMEOUT_S))
+                        Duration(nanoseconds=int(left * 1e9)))
     finally:
         if own_node:
             node.destroy_node()
