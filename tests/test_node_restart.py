@@ -24,6 +24,9 @@ from tests.graph_probe import Probe
 NODES = ("recorder", "mpc", "soft_sensor", "plant")
 
 
+RESTART_CYCLES = 12
+
+
 def graph_for(root: Path, namespace: str, cycles: int) -> NodeGraph:
     return NodeGraph(root / "logs", dict(os.environ), namespace, {
         "plant": {"mode": "lockstep", "command_timeout_s": 3.0, "scenario": "custom",
@@ -41,7 +44,8 @@ def shm_clean() -> str:
 @pytest.mark.parametrize("victim", ["mpc", "soft_sensor"])
 def test_a_killed_node_is_bridged_by_the_press_and_rejoins_after_restart(tmp_path, victim):
     namespace = f"restart_{victim}"
-    graph = graph_for(tmp_path, namespace, cycles=4)
+    # A cycle with a node down takes ~0.7 s, a restart 3-8 s: enough cycles begin after it.
+    graph = graph_for(tmp_path, namespace, cycles=RESTART_CYCLES)
     probe = Probe(namespace)
     try:
         graph.start(NODES)
@@ -50,6 +54,13 @@ def test_a_killed_node_is_bridged_by_the_press_and_rejoins_after_restart(tmp_pat
         assert graph.kill(victim) == -9
         assert re.search(r"[1-9]\d* zombie segments cleaned", shm_clean())
         graph.start([victim])
+        # The press goes on meanwhile; the node takes seconds to start (more on a loaded
+        # machine). Cycles that begin once it is ready and matched are its to serve.
+        assert graph.wait_for_output(victim, "ready", 60.0), graph.processes[victim].output()
+        time.sleep(1.0)
+        with probe.cond:
+            begun = {m.workpiece_id for m in probe.received[topics.PRESS_EVENTS.name]
+                     if m.phase == Phase.TRANSPORT_START}
         end2 = probe.wait_for(topics.PRESS_EVENTS.name, lambda m: m.workpiece_id == wp1
                               and m.phase == Phase.WAIT_END and m.stroke_index == 2, 60.0)
         # Without a decision for wait 2 the press used command 1's plan (valid, bounded).
@@ -61,13 +72,16 @@ def test_a_killed_node_is_bridged_by_the_press_and_rejoins_after_restart(tmp_pat
         probe.close()
         graph.stop_all()
     presses = run_report.read_run(bag_messages(tmp_path / "bag"))
-    cycles = list(presses[f"/{namespace}"].cycles.values())
-    assert len(cycles) == 4 and all(c.quenched for c in cycles)
-    # The restarted node serves the last cycle: three optimized decisions, all applied.
-    last = cycles[-1]
-    assert sorted(last.commands) == [1, 2, 3]
-    assert not any(c.fallback for c in last.commands.values())
-    assert all(not last.default_waits[k] for k in (1, 2, 3))
+    cycles = presses[f"/{namespace}"].cycles
+    assert len(cycles) == RESTART_CYCLES and all(c.quenched for c in cycles.values())
+    # The restarted node serves every cycle begun after it was ready: three optimized
+    # decisions each, all applied.
+    served = [c for wp, c in cycles.items() if wp not in begun]
+    assert served, f"no cycle began after the restart ({sorted(begun)})"
+    for cycle in served:
+        assert sorted(cycle.commands) == [1, 2, 3]
+        assert not any(c.fallback for c in cycle.commands.values()), cycle.commands
+        assert all(not cycle.default_waits[k] for k in (1, 2, 3))
     assert "ready" in (tmp_path / "logs" / f"{victim}.2.log").read_text()
 
 
