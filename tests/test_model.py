@@ -237,7 +237,7 @@ def test_channel_loss_weights(dataset_path: Path, prepared: mdata.Prepared, trai
     """The weighted loss is the weighted mean of the per-channel MAEs of normalized outputs
     (equal weights of any size: the plain MAE); a weighted run records its weights, trains
     differently and cannot resume an unweighted one; bad weights are refused by name."""
-    from deepforge_ros.commands.train import channel_weights
+    from deepforge_ros.commands.train import parse_channel_weights
 
     network, val = load_checkpoint(trained).network, prepared.splits["val"]
     with torch.inference_mode():
@@ -263,10 +263,10 @@ def test_channel_loss_weights(dataset_path: Path, prepared: mdata.Prepared, trai
               progress=False, prepared=prepared, resume=True)
     with pytest.raises(ValueError, match="loss_weights must be 6"):
         TrainSettings(loss_weights=(1.0, 1.0, 1.0, 1.0, 0.0, 1.0))
-    assert channel_weights(["recrystallized_fraction=2.5"]) == (1, 1, 1, 1, 2.5, 1)
+    assert parse_channel_weights(["recrystallized_fraction=2.5"]) == (1, 1, 1, 1, 2.5, 1)
     for bad in ("grain=2", "grain_size_um", "ux_mm=fast"):
         with pytest.raises(ValueError, match="--channel-weight"):
-            channel_weights([bad])
+            parse_channel_weights([bad])
 
 
 # --------------------------------------------------------------------------- checkpoint

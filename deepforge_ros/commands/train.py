@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
-def channel_weights(pairs: list[str]) -> tuple[float, ...]:
+def parse_channel_weights(pairs: list[str]) -> tuple[float, ...]:
     """``["name=w", ...]`` -> the six loss weights in layout order (unnamed channels 1)."""
     from deepforge_ros import layout
 
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         settings = TrainSettings(
-            loss_weights=channel_weights(args.channel_weight),
+            loss_weights=parse_channel_weights(args.channel_weight),
             split_seed=args.split_seed, contour_key=args.contour_key,
             contour_mode=args.contour_norm, noise_max_k=args.noise_max,
             p_missing=args.p_missing, lr_schedule=args.lr_schedule, num_threads=args.threads)

@@ -274,14 +274,13 @@ class WaitTimeMPC:
         self._last_plan: dict[str, Plan] = {}
 
     def _derive(self) -> None:
-        """Field A's mask, the flat indices of the grain size inside it in a (6, 21, 11) state
-        and the wait grid, from the current settings (again when ``settings`` is replaced, as
+        """The flat indices of the grain size in field A in a (6, 21, 11) state and the wait
+        grid, from the current settings (again when ``settings`` is replaced, as
         the MPC node's reconfiguration does)."""
         if self._derived_from is self.settings:
             return
-        self._mask = self.settings.spec.mask
         grain = np.zeros(layout.STATE_SHAPE, dtype=bool)
-        grain[layout.GRAIN_SIZE][self._mask] = True
+        grain[layout.GRAIN_SIZE][self.settings.spec.mask] = True
         self._grain_outputs = np.flatnonzero(grain)
         self._grid_waits = self.settings.grid
         self._derived_from = self.settings

@@ -632,7 +632,7 @@ class _SilhouetteModel:
         self.y_rows_scaled = y_rows / se
         self.row_index = np.arange(y_rows.size)
         self.ones = np.ones(max(d_top.size, d_bottom.size))
-        self.ones_index = np.arange(self.ones.size)  # column indices of the caps
+        self.cap_columns = np.arange(self.ones.size)  # row indices into a cap's columns
         self.caps_se_d2 = (se**2 * d_top**2, se**2 * d_bottom**2)
         four = np.arange(4)
         self.pair_offsets = (four[:, None] * self.n_coef + four[None, :]).ravel()  # in J^T J
@@ -726,7 +726,7 @@ class _SilhouetteModel:
         q2 += side * yc[cand]
         q2[~valid] = -np.inf
         j = q2.argmax(axis=1)
-        rows = self.ones_index[:se_d2.size]
+        rows = self.cap_columns[:se_d2.size]
         return side * q2[rows, j], np.where(valid[rows, j], cand[j], -1)
 
     def residuals(self, p: FloatArray) -> FloatArray:
