@@ -67,6 +67,6 @@ WAIT_TIME_S = ParameterRange("wait_time_s", 1.0, 60.0)
 UPSETTING_TIME_S = ParameterRange("upsetting_time_s", 0.05, 0.15)
 HEIGHT_STRAINS: tuple[float, float, float] = (0.3, 0.3, 0.4)  # true height strain per stroke
 
-# Default billet (ARCHITECTURE.md section 1).
+# Default billet (docs/material.md: large enough to stay hot over 60 s waits).
 BILLET_DIAMETER_MM = 100.0
 BILLET_HEIGHT_MM = 150.0

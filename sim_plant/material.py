@@ -117,7 +117,7 @@ class RecrystallizationLaw:
     d_min_um: float = 15.0  # [A] floor of the recrystallized grain size
     complete_fraction: float = 0.95  # [L] X above which grains grow
     # Metadynamic branch (eps_a >= eps_c).
-    # [A] MATERIAL.md calls the branch optional; False: always static. Calibrated: off, the C-Mn
+    # [A] an optional branch (docs/material.md); False: always static. Calibrated: off, the C-Mn
     # d_mrx law gives 48-72 um at 1100-1200 C and 3/s (no refinement of the hot body)
     metadynamic: bool = False
     f_mrx: float = 1.0  # [A]

@@ -1,6 +1,6 @@
 """Austenite microstructure at material points: recrystallization, grain refinement, growth.
 
-Integrates the laws of MATERIAL.md (constants in ``material.RecrystallizationLaw`` and
+Integrates the laws of docs/material.md (constants in ``material.RecrystallizationLaw`` and
 ``material.FlowStressLaw``) along the thermal history the caller supplies, vectorized over any
 number of points (the plant: every 2x2 Gauss point of every element, flattened).
 
@@ -10,7 +10,7 @@ Model, per point and interpass (the time between two strokes):
   the 0.05-0.15 s stroke is neglected (dynamic recrystallization only selects the metadynamic
   branch afterwards). The stroke's accumulated strain is
   ``eps_a = eps_stroke + retained``, ``retained = eps_pending + (1 - X_prev) eps_a_prev``
-  (MATERIAL.md's rule; ``eps_pending`` is strain that was too small to start SRX, see below).
+  (docs/material.md; ``eps_pending`` is strain that was too small to start SRX, see below).
 - ``eps_a >= min_strain`` starts a new interpass: ``d_in = d``, ``X = 0``, Avrami integral 0,
   target ``d_srx`` from the static law with ``d0 = d_in``, or the metadynamic branch when
   ``eps_a >= eps_c = 0.8 eps_p(eps_dot, T, d_in)``, with Z' from the stroke's rate and T.

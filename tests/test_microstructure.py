@@ -1,4 +1,4 @@
-"""Microstructure laws at material points against their closed forms (MATERIAL.md).
+"""Microstructure laws at material points against their closed forms (docs/material.md).
 
 Closed forms are written out here from the constants, independently of the law's methods, so a
 wrong exponent or activation energy in either place fails a test.
@@ -23,7 +23,7 @@ from sim_plant.microstructure import (
     quench,
 )
 
-# The laws are checked against MATERIAL.md's starting values, not the shipped calibration
+# The laws are checked against the starting values of docs/material.md, not the shipped calibration
 # (docs/calibration.md moves some [A] constants): pin them here.
 M = Material(recrystallization=replace(DEFAULT_MATERIAL.recrystallization,
                                        a_srx_s_per_um2=1.15e-14, metadynamic=True))
@@ -108,7 +108,7 @@ def test_grain_growth_of_undeformed_material() -> None:
     advance_history(state, [(0.1, np.array([1200.0, 1100.0]))] * 300, material)
     closed = (28.6**4 + 30.0 * np.array([gg_rate(1200.0), gg_rate(1100.0)])) ** 0.25
     np.testing.assert_allclose(state.grain_size_um, closed, rtol=1e-11)
-    assert state.grain_size_um[0] == pytest.approx(40.0, abs=0.5)  # MATERIAL.md: "about 40"
+    assert state.grain_size_um[0] == pytest.approx(40.0, abs=0.5)  # docs/material.md: "about 40 um in 30 s"
     np.testing.assert_array_equal(state.recrystallized_fraction, 1.0)
 
 

@@ -1,4 +1,4 @@
-"""The DeepForge network (paper Table "architecture of the DeepForge", ARCHITECTURE.md s.4).
+"""The DeepForge network (paper Table "architecture of the DeepForge").
 
 contours (B, 3, 32) -> 3 x [Conv1D (kernel 3, padding 1: 32 points kept) + ReLU] -> (B, 32, 32)
 -> GRU (hidden 16) along the 32 contour points -> (B, 32, 16) -> flatten (512)
@@ -37,7 +37,7 @@ class NetworkConfig:
         hidden_sizes: widths of the hidden linear layers (ReLU after each).
         dropout: dropout probability between linear layers (training only).
         relu_after_gru: the paper's caption puts a ReLU after "each operation"; the reference
-            reading (ARCHITECTURE.md) has none on the GRU's tanh-bounded output.
+            reading of the paper has none on the GRU's tanh-bounded output.
     """
 
     conv_channels: tuple[int, ...] = (8, 16, 32)
