@@ -108,7 +108,7 @@ def test_grain_growth_of_undeformed_material() -> None:
     advance_history(state, [(0.1, np.array([1200.0, 1100.0]))] * 300, material)
     closed = (28.6**4 + 30.0 * np.array([gg_rate(1200.0), gg_rate(1100.0)])) ** 0.25
     np.testing.assert_allclose(state.grain_size_um, closed, rtol=1e-11)
-    assert state.grain_size_um[0] == pytest.approx(40.0, abs=0.5)  # docs/material.md: "about 40 um in 30 s"
+    assert state.grain_size_um[0] == pytest.approx(40.0, abs=0.5)  # docs/material.md
     np.testing.assert_array_equal(state.recrystallized_fraction, 1.0)
 
 
