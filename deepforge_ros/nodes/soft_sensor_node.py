@@ -8,16 +8,15 @@ The logic is ``deepforge_ros.graph.estimator.Estimator``; this file only adapts 
 
 from __future__ import annotations
 
-import functools
 import time
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature
 from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
+from deepforge_ros.grain_map import GrainImageRenderer
 from deepforge_ros.graph import topics
 from deepforge_ros.graph.data import Contour, Fields, Frame
 from deepforge_ros.graph.estimator import Estimator, EstimatorSettings
@@ -64,23 +63,6 @@ PARAMS = (
 )
 
 
-@functools.cache
-def _viridis_lut() -> npt.NDArray[np.uint8]:
-    """256 rgb8 entries of matplotlib's viridis (built once: the import alone takes ~0.3 s)."""
-    from matplotlib import colormaps
-
-    return (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
-
-
-def grain_size_rgb(grain_um: npt.NDArray[np.floating], limit_um: float, scale: int = 10
-                   ) -> npt.NDArray[np.uint8]:
-    """(21, 11) grain size -> (210, 110, 3) rgb8, top of the part up, 0..2x limit on viridis."""
-    lut = _viridis_lut()
-    index = np.clip(np.asarray(grain_um) / (2.0 * limit_um) * 255.0, 0, 255).astype(np.intp)
-    rgb = lut[index[::-1]]
-    return np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
-
-
 class SoftSensorNode(DeepForgeNode):
     def __init__(self) -> None:
         super().__init__(topics.SOFT_SENSOR_NODE, PARAMS)
@@ -88,7 +70,11 @@ class SoftSensorNode(DeepForgeNode):
         self.sensor = SoftSensor.load(path, num_threads=int(self.param("num_threads")))
         from deepforge_ros.spec import load_spec
 
-        self.limit_um = load_spec().grain_size_limit_um
+        spec = load_spec()
+        self.limit_um = spec.grain_size_limit_um
+        # Built once here (the colour map's matplotlib import held a stroke start up by
+        # ~100 ms when it was lazy); a frame then costs ~1 ms. Scale: deepforge_ros.grain_map.
+        self.grain_image = GrainImageRenderer(self.limit_um, spec.mask)
         self.estimator = Estimator(self.sensor, self._extraction(self.values()),
                                    self._timing(self.values()))
         self.counts = {"frames": 0, "frames_rejected": 0, "contours": 0,
@@ -105,11 +91,9 @@ class SoftSensorNode(DeepForgeNode):
         self.create_timer(0.05, self.on_poll)
         self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
-        # Warm-up: whatever loads lazily would otherwise delay the first cycle's decisions
-        # (the colormap's matplotlib import held a stroke start up by ~100 ms).
+        # Warm-up: whatever loads lazily would otherwise delay the first cycle's decisions.
         warm = np.full((1, 3, layout.N_CONTOUR), 1100.0, dtype=np.float32)
         self.sensor.predict(warm, np.full((1, 3, 3), [0.1, 10.0, 0.0], dtype=np.float32))
-        _viridis_lut()
         self.get_logger().info(f"soft sensor ready: model {self.sensor.model_id} "
                                f"({self.sensor.checkpoint.path})")
 
@@ -186,7 +170,7 @@ class SoftSensorNode(DeepForgeNode):
             self.fields_pub.publish(convert.fields_to_msg(item))
             if self.param("publish_grain_size_image"):
                 self.image_pub.publish(convert.rgb_image(
-                    grain_size_rgb(item.data[layout.GRAIN_SIZE], self.limit_um), item.stamp_ns))
+                    self.grain_image.render(item.data[layout.GRAIN_SIZE]), item.stamp_ns))
         for warning in self.estimator.drain_warnings():
             self.counts["events_ignored"] += warning.startswith("event ignored")
             self._problem(warning)
