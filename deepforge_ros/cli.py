@@ -69,6 +69,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args))
     except KeyboardInterrupt:
         return 130
+    except ValueError as error:  # a bad part spec read anywhere below (run, replay, evaluate)
+        from deepforge_ros.spec import SpecError
+
+        if not isinstance(error, SpecError):
+            raise
+        print(f"deepforge {name}: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

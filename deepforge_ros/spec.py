@@ -2,12 +2,21 @@
 
 Loaded from ``config/spec.yaml`` (the one place these numbers live), used by the plant's
 summaries, the controller's cost and the evaluation of closed-loop runs. Plain Python.
+
+Every value is validated where a spec is made (``PartSpec`` itself, so a spec built in code is
+checked as one read from a file): field A's rows and columns are integer node indices inside
+the 21 x 11 grid (a 1.9 is refused, never truncated to 1), the numbers are finite and in the
+ranges below, and a spec file with a missing or unknown key is refused. A refusal is a
+``SpecError`` (a ``ValueError``) whose message is one line naming the key and the bad value.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -17,10 +26,56 @@ from deepforge_ros.layout import N_COLS, N_ROWS, WAIT_TIME_S
 
 DEFAULT_SPEC_FILE = Path(__file__).with_name("config") / "spec.yaml"
 
+# The accepted ranges (inclusive unless noted). A grain-size limit beyond 500 um or a wait
+# weight beyond 1000 (one node of field A in violation would then be worth less than a
+# thousandth of the wait cost) is a typo, not a specification.
+GRAIN_SIZE_LIMIT_UM = (0.0, 500.0)  # low exclusive
+WAIT_COST_WEIGHT = (0.0, 1000.0)
+FIELD_A_KEYS = ("rows", "cols")
+SPEC_KEYS = ("field_a", "grain_size_limit_um", "safety_margin_um", "wait_cost_weight")
+
+
+class SpecError(ValueError):
+    """A part specification that is refused; the message is one line naming the key."""
+
+
+def _index_pair(key: str, value: Any, size: int) -> tuple[int, int]:
+    """``[low, high]`` of integer node indices with 0 <= low <= high < size."""
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise SpecError(f"{key} must be a pair [first, last] of node indices, got {value!r}")
+    for item in value:
+        if isinstance(item, bool) or not isinstance(item, int | np.integer):
+            raise SpecError(f"{key} must hold integer node indices, got {item!r} in {value!r}")
+    low, high = int(value[0]), int(value[1])
+    if not 0 <= low <= high < size:
+        raise SpecError(f"{key} = [{low}, {high}] is not a range first <= last inside "
+                        f"0..{size - 1}")
+    return low, high
+
+
+def _number(key: str, value: Any, low: float, high: float, low_open: bool = False,
+            high_open: bool = False) -> float:
+    """A finite real number in [low, high] (open ends as flagged)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise SpecError(f"{key} must be a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise SpecError(f"{key} = {number} is not finite")
+    if number < low or (low_open and number == low) or number > high or (
+            high_open and number == high):
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        raise SpecError(f"{key} = {number:g} is outside {interval}")
+    return number
+
 
 @dataclass(frozen=True)
 class PartSpec:
-    """Field A (an inclusive block of nodes) and the grain-size limit it must meet."""
+    """Field A (an inclusive block of nodes) and the grain-size limit it must meet.
+
+    Raises:
+        SpecError: a value out of range, not finite, or not an integer index (in
+            ``__post_init__``, so no invalid spec exists).
+    """
 
     rows: tuple[int, int]
     cols: tuple[int, int]
@@ -29,18 +84,30 @@ class PartSpec:
     wait_cost_weight: float
 
     def __post_init__(self) -> None:
-        for name, bounds, size in (("rows", self.rows, N_ROWS), ("cols", self.cols, N_COLS)):
-            low, high = bounds
-            if not 0 <= low <= high < size:
-                raise ValueError(f"field A {name} {low}..{high} outside 0..{size - 1}")
-        if not np.isfinite(self.grain_size_limit_um) or self.grain_size_limit_um <= 0.0:
-            raise ValueError(
-                f"grain_size_limit_um must be positive, got {self.grain_size_limit_um}")
-        if not 0.0 <= self.safety_margin_um < self.grain_size_limit_um:
-            raise ValueError(
-                f"safety_margin_um must be in [0, limit), got {self.safety_margin_um}")
-        if self.wait_cost_weight < 0.0:
-            raise ValueError(f"wait_cost_weight must be >= 0, got {self.wait_cost_weight}")
+        setter = object.__setattr__  # frozen: store the normalized values
+        setter(self, "rows", _index_pair("field_a.rows", self.rows, N_ROWS))
+        setter(self, "cols", _index_pair("field_a.cols", self.cols, N_COLS))
+        limit = _number("grain_size_limit_um", self.grain_size_limit_um, *GRAIN_SIZE_LIMIT_UM,
+                        low_open=True)
+        setter(self, "grain_size_limit_um", limit)
+        setter(self, "safety_margin_um", _number("safety_margin_um", self.safety_margin_um, 0.0,
+                                                 limit, high_open=True))
+        setter(self, "wait_cost_weight", _number("wait_cost_weight", self.wait_cost_weight,
+                                                 *WAIT_COST_WEIGHT))
+
+    @classmethod
+    def from_mapping(cls, raw: Any) -> PartSpec:
+        """The spec of a parsed spec document (the layout of ``config/spec.yaml``).
+
+        Raises:
+            SpecError: not a mapping, a missing or unknown key, or a bad value.
+        """
+        top = _keys("the spec", raw, SPEC_KEYS)
+        field_a = _keys("field_a", top["field_a"], FIELD_A_KEYS)
+        return cls(rows=field_a["rows"], cols=field_a["cols"],
+                   grain_size_limit_um=top["grain_size_limit_um"],
+                   safety_margin_um=top["safety_margin_um"],
+                   wait_cost_weight=top["wait_cost_weight"])
 
     @property
     def mask(self) -> npt.NDArray[np.bool_]:
@@ -70,17 +137,38 @@ class PartSpec:
         return self.violations(grain_size_um) == 0
 
 
+def _keys(what: str, raw: Any, keys: tuple[str, ...]) -> Mapping[str, Any]:
+    if not isinstance(raw, Mapping):
+        raise SpecError(f"{what} must be a mapping with keys {', '.join(keys)}, got {raw!r}")
+    if missing := [k for k in keys if k not in raw]:
+        raise SpecError(f"{what}: missing key {', '.join(missing)}")
+    if unknown := [str(k) for k in raw if k not in keys]:
+        raise SpecError(f"{what}: unknown key {', '.join(unknown)} (known: {', '.join(keys)})")
+    return raw
+
+
 def load_spec(path: Path | str = DEFAULT_SPEC_FILE) -> PartSpec:
-    """Read a spec YAML; a missing key or bad value raises ValueError naming the file."""
+    """Read and validate a spec YAML.
+
+    Args:
+        path: the spec file (layout of ``config/spec.yaml``).
+
+    Returns:
+        The validated spec.
+
+    Raises:
+        SpecError: one line naming the file and the key (unreadable file, not YAML, a missing,
+            unknown or bad value).
+    """
     path = Path(path)
     try:
-        raw = yaml.safe_load(path.read_text())
-        return PartSpec(
-            rows=(int(raw["field_a"]["rows"][0]), int(raw["field_a"]["rows"][1])),
-            cols=(int(raw["field_a"]["cols"][0]), int(raw["field_a"]["cols"][1])),
-            grain_size_limit_um=float(raw["grain_size_limit_um"]),
-            safety_margin_um=float(raw["safety_margin_um"]),
-            wait_cost_weight=float(raw["wait_cost_weight"]),
-        )
-    except (OSError, KeyError, TypeError, IndexError, ValueError, yaml.YAMLError) as error:
-        raise ValueError(f"invalid part specification {path}: {error}") from error
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        return PartSpec.from_mapping(raw)
+    except SpecError as error:
+        raise SpecError(f"invalid part specification {path}: {error}") from None
+    except OSError as error:
+        raise SpecError(f"cannot read part specification {path}: {error.strerror or error}"
+                        ) from None
+    except (yaml.YAMLError, UnicodeDecodeError) as error:
+        first = " ".join(str(error).split())
+        raise SpecError(f"invalid part specification {path}: not YAML ({first})") from None

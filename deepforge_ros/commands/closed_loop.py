@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -42,9 +43,13 @@ def run(args: argparse.Namespace) -> int:
         save_report,
     )
     from deepforge_ros.control.mpc import MPCSettings
-    from deepforge_ros.spec import load_spec
+    from deepforge_ros.spec import SpecError, load_spec
 
-    spec = load_spec(args.spec)
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as error:
+        print(f"deepforge closed-loop: {error}", file=sys.stderr)
+        return 2
     predictor = None
     if "mpc" in args.controllers:
         from deepforge_ros.model.inference import SoftSensor

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
 
 import numpy as np
 
 from deepforge_ros import layout
-from deepforge_ros.spec import DEFAULT_SPEC_FILE, PartSpec, load_spec
+from deepforge_ros.spec import DEFAULT_SPEC_FILE, PartSpec, SpecError, load_spec
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,7 +47,11 @@ def field_a_summary(grain_size_um: np.ndarray, spec: PartSpec) -> dict[str, Any]
 def run(args: argparse.Namespace) -> int:
     from sim_plant.process import Plant, PlantSettings, Strategy
 
-    spec = load_spec(args.spec)
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as error:
+        print(f"deepforge simulate: {error}", file=sys.stderr)
+        return 2
     strategy = Strategy(args.oven, args.transport, tuple(args.upsetting), tuple(args.waits))
     try:
         strategy.validate()

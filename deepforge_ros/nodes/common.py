@@ -7,7 +7,10 @@ from __future__ import annotations
 import contextlib
 import gc
 import json
+import os
+import re
 import sys
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -277,15 +280,113 @@ def freeze_startup_objects() -> int:
     return gc.get_freeze_count()
 
 
+# rcl's messages for a ROS argument it cannot parse, and the form each argument must have.
+_RCL_RULE = re.compile(r"Couldn't parse (?P<what>[^:']+): '(?P<argument>.*)'\. Error: "
+                       r"(?P<detail>.*?)(?:, at /[^,]*)*$", re.DOTALL)
+_RCL_TRAILING = re.compile(r"Couldn't parse trailing (?P<flag>\S+) flag\. (?P<detail>.*?)\.?"
+                           r"(?:, at /[^,]*)*$", re.DOTALL)
+_EXPECTED_FORM = {
+    "parameter override rule": "-p NAME:=VALUE (VALUE in YAML)",
+    "remap rule": "-r FROM:=TO (e.g. -r __ns:=/press1, -r __node:=name, -r topic:=other)",
+    "log level": "--log-level [LOGGER:=]debug|info|warn|error|fatal",
+    "params file": "--params-file FILE (a ROS parameter YAML file)",
+}
+_ROS_FLAGS_WITH_VALUE = ("-p", "--param", "-r", "--remap", "--params-file", "--log-level",
+                         "-e", "--enclave", "--log-config-file", "--log-file-name")
+
+
+def ros_arguments(argv: Sequence[str]) -> list[str]:
+    """The words of every ``--ros-args`` section of ``argv`` (each up to ``--`` or the next
+    ``--ros-args``)."""
+    words: list[str] = []
+    inside = False
+    for word in argv:
+        if word == "--ros-args":
+            inside = True
+        elif word == "--":
+            inside = False
+        elif inside:
+            words.append(word)
+    return words
+
+
+def params_file_problem(argv: Sequence[str]) -> str | None:
+    """Why a ``--params-file`` of ``argv`` cannot be used (missing or unreadable), or None.
+    Checked before rcl sees it, to name the file instead of rcl's parser."""
+    words = ros_arguments(argv)
+    for flag, value in zip(words, [*words[1:], ""], strict=True):
+        if flag != "--params-file" or not value or value in _ROS_FLAGS_WITH_VALUE:
+            continue
+        path = Path(value)
+        if not path.is_file():
+            return f"bad ROS argument '--params-file {value}': no such file"
+        if not os.access(path, os.R_OK):
+            return f"bad ROS argument '--params-file {value}': not readable"
+    return None
+
+
+def describe_rcl_argument_error(text: str) -> str:
+    """One line for rcl's error about a malformed ROS argument: the argument and the form it
+    must have (rcl's lexer positions and source locations left out)."""
+    text = " ".join(text.split())
+    text = text.removeprefix("failed to initialize rcl: ")
+    if match := _RCL_TRAILING.search(text):
+        flag = match["flag"]
+        return f"bad ROS argument '{flag}' at the end: {match['detail'].rstrip('.')}"
+    if match := _RCL_RULE.search(text):
+        what, argument = match["what"], match["argument"]
+        form = _EXPECTED_FORM.get(what)
+        if form is None or what == "params file":
+            detail = match["detail"].rstrip(".")
+            return f"bad ROS argument '{argument}': cannot parse the {what} ({detail})"
+        return f"bad ROS argument '{argument}': not a valid {what}; expected {form}"
+    return re.sub(r"(?:, at /[^,]*)+$", "", text)
+
+
+def _init_rclpy(argv: list[str]) -> str | None:
+    """``rclpy.init(args=argv)``; returns the one-line reason when rcl refuses the arguments.
+    rcl also logs its own "Failed to parse global arguments" to stderr (file descriptor 2,
+    from C): that is held back while rcl parses and shown only when the init succeeded."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            rclpy.init(args=argv)
+            error: Exception | None = None
+        except Exception as caught:  # noqa: BLE001 - rclpy's RCLError is not public API
+            error = caught
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        if error is None:
+            captured.seek(0)
+            if text := captured.read():
+                sys.stderr.buffer.write(text)
+                sys.stderr.flush()
+            return None
+    message = str(error)
+    if "rcl" not in type(error).__name__.lower() and "rcl" not in message:
+        raise error
+    return describe_rcl_argument_error(message)
+
+
 def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None,
              help_text: str = "") -> int:
     """The Jazzy idiom: init, spin until Ctrl-C / SIGTERM / external shutdown, then clean up.
-    ``--help`` prints ``help_text``. A refused parameter or a failed start is printed as one
-    clear line and exits non-zero."""
+    ``--help`` prints ``help_text``. A malformed ROS argument, a refused parameter or a failed
+    start is printed as one clear line and exits with status 2."""
     if help_text and wants_help(args):
         print(help_text)
         return 0
-    rclpy.init(args=list(args) if args is not None else sys.argv)
+    argv = list(args) if args is not None else list(sys.argv)
+    program = Path(argv[0]).name if argv else getattr(factory, "__name__", "node")
+    reason = params_file_problem(argv)
+    if reason is None:
+        reason = _init_rclpy(argv)
+    if reason is not None:
+        print(f"{program}: {reason}", file=sys.stderr)
+        return 2
     node: DeepForgeNode | None = None
     try:
         try:
