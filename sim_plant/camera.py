@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from deepforge_ros.ir import radiance_relative, resample_contour, temperature_from_radiance
+from deepforge_ros.contour_sampling import resample_contour
 from deepforge_ros.layout import (
     BILLET_DIAMETER_MM,
     BILLET_HEIGHT_MM,
@@ -38,6 +38,7 @@ from deepforge_ros.layout import (
     UX,
     UY,
 )
+from deepforge_ros.radiometry import radiance_relative, temperature_from_radiance
 from sim_plant.material import ThermalProperties
 from sim_plant.mesh import Mesh
 
@@ -157,12 +158,12 @@ def observable_contour(
 
     The outline runs from the bottom-outer corner up the side and across the top to the axis
     (``surface_polyline``). The contour is sampled by the extractor's own rule
-    (``deepforge_ros.ir.contour_sample_indices``): 21 points equally spaced in height on the
-    visible lateral surface (the outline off the die planes), 11 equally spaced in radius on
-    the top face (folded material included), the corner shared. This, not the temperatures of
-    the contour material nodes (which fold onto the die faces in strokes 2 and 3), is what the
-    soft sensor receives from a camera, so it is what it is trained on. On an undeformed
-    billet the two coincide.
+    (``deepforge_ros.contour_sampling.contour_sample_indices``): 21 points equally spaced in
+    height on the visible lateral surface (the outline off the die planes), 11 equally spaced
+    in radius on the top face (folded material included), the corner shared. This, not the
+    temperatures of the contour material nodes (which fold onto the die faces in strokes 2 and
+    3), is what the soft sensor receives from a camera, so it is what it is trained on. On an
+    undeformed billet the two coincide.
     """
     r, z, t = _validated_profile(r_mm, z_mm, temperature_c)
     return resample_contour(r, z, t)[2]

@@ -468,8 +468,8 @@ def test_elevation_is_calibrated_on_the_billet_not_on_a_barrel(
 def test_observable_contours_of_predicted_states_match_the_plant() -> None:
     """The controller's rollouts see predicted states on the 21 x 11 grid only: the batched
     rule on that coarse outline must agree with the plant's fine observable contour."""
+    from deepforge_ros.contour_sampling import STATE_PLANE_TOLERANCE
     from deepforge_ros.ir import observable_contours_of_states, outline_of_states
-    from deepforge_ros.ir.contour import STATE_PLANE_TOLERANCE
     from sim_plant.process import Plant, Strategy
 
     result = Plant().simulate(Strategy(1180.0, 10.0, (0.1,) * 3, (30.0, 10.0, 10.0)))
