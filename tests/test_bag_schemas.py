@@ -9,7 +9,12 @@ from deepforge_msgs.msg import MicrostructureField, WaitTimeCommand
 from rclpy.serialization import serialize_message
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from deepforge_ros.io.msgdefs import DELIMITER, field_types, full_definition
+from deepforge_ros.io.msgdefs import (
+    DELIMITER,
+    field_types,
+    full_definition,
+    normalize_type_name,
+)
 from deepforge_ros.io.recorded_types import RECORDED_TYPES
 
 
@@ -17,8 +22,11 @@ from deepforge_ros.io.recorded_types import RECORDED_TYPES
 def test_full_definition_is_complete_and_parses(type_name: str) -> None:
     text = full_definition(type_name)
     blocks = text.split(DELIMITER + "\n")
-    names = [type_name] + [b.splitlines()[0].removeprefix("MSG: ") for b in blocks[1:]]
+    headers = [b.splitlines()[0].removeprefix("MSG: ") for b in blocks[1:]]
     assert all(b.splitlines()[0].startswith("MSG: ") for b in blocks[1:])
+    # rosbag2's spelling, the one a field uses (pkg/Type): what Foxglove's rosmsg looks up.
+    assert all(h.count("/") == 1 for h in headers), headers
+    names = [type_name] + [normalize_type_name(h) for h in headers]
     assert len(names) == len(set(names)), "a dependency is listed twice"
     # Closed under dependencies: every field type of every block is itself in the text.
     for name, block in zip(names, [blocks[0]] + ["\n".join(b.splitlines()[1:])
@@ -32,8 +40,9 @@ def test_full_definition_is_complete_and_parses(type_name: str) -> None:
 
 def test_header_dependency_chain() -> None:
     text = full_definition("deepforge_msgs/msg/PressEvent")
-    assert "MSG: std_msgs/msg/Header" in text
-    assert "MSG: builtin_interfaces/msg/Time" in text
+    assert "\nMSG: std_msgs/Header\n" in text
+    assert "\nMSG: builtin_interfaces/Time\n" in text
+    assert "/msg/" not in text
     assert text.startswith("# An event of the press cell")
 
 

@@ -1,9 +1,12 @@
 """Complete message definitions in rosbag2's ``ros2msg`` schema encoding.
 
 rosbag2 stores, per recorded type, the type's ``.msg`` text followed by the text of every type it
-depends on (recursively), each introduced by a line of 80 ``=`` and a line ``MSG: pkg/msg/Type``.
-Independent readers (rosbags, Foxglove) build their decoders from this text, so it must be
-complete. The ``.msg`` files are found through the ament index (``share/<pkg>/msg/<Type>.msg``).
+depends on (recursively), each introduced by a line of 80 ``=`` and a line ``MSG: pkg/Type``:
+the name as a field spells the type (``std_msgs/Header``, not ``std_msgs/msg/Header``), which
+is what rosbag2 writes and what Foxglove's ``@foxglove/rosmsg`` looks a field's type up by.
+Independent readers (rosbags, mcap-ros2-support, Foxglove) build their decoders from this text,
+so it must be complete. The ``.msg`` files are found through the ament index
+(``share/<pkg>/msg/<Type>.msg``).
 """
 
 from __future__ import annotations
@@ -69,10 +72,17 @@ def field_types(text: str, package: str) -> list[str]:
     return types
 
 
+def field_spelling(type_name: str) -> str:
+    """``pkg/msg/Type`` (or ``pkg/Type``) -> ``pkg/Type``, the name a ``MSG:`` header carries."""
+    package, name = normalize_type_name(type_name).split("/msg/")
+    return f"{package}/{name}"
+
+
 def full_definition(
     type_name: str, read: Callable[[str], str] = lambda t: find_msg_file(t).read_text()
 ) -> str:
-    """The complete ``ros2msg`` definition of a type: its text, then every dependency once."""
+    """The complete ``ros2msg`` definition of a type: its text, then every dependency once,
+    each after a ``MSG: pkg/Type`` header (``field_spelling``)."""
     root = normalize_type_name(type_name)
     texts: dict[str, str] = {}
     pending = [root]
@@ -85,5 +95,5 @@ def full_definition(
     parts = [texts[root].rstrip("\n")]
     for name, text in texts.items():
         if name != root:
-            parts.append(f"{DELIMITER}\nMSG: {name}\n{text.rstrip(chr(10))}")
+            parts.append(f"{DELIMITER}\nMSG: {field_spelling(name)}\n{text.rstrip(chr(10))}")
     return "\n".join(parts) + "\n"
