@@ -1,9 +1,13 @@
 """Training data for the soft sensor: many plant cycles over the Table 1 parameter space.
 
 Strategies are a Latin-hypercube design (scipy.stats.qmc, seeded), so a dataset is fully
-determined by (seed, number of cycles, material, plant settings, code). Cycles run in parallel
-processes in chunks; every finished chunk is written at once to ``<output>.parts/``, so an
-interrupted run resumes without redoing finished cycles. The result is one compressed ``.npz``.
+determined by (seed, number of cycles, material, plant settings, code). Cycles run in chunks of
+``CHUNK_SIZE``, one Dask task each (``deepforge_ros.parallel``: a local cluster of worker
+processes, or a running one); a chunk is a pure function of its cycles' strategies (taken from
+the whole run's design by index), so the data are bit-identical whatever the number of workers
+and their order. Every finished chunk is written at once to ``<output>.parts/``, so an
+interrupted run resumes without redoing finished cycles; a task lost with its worker is re-run.
+The result is one compressed ``.npz``.
 """
 
 from __future__ import annotations
@@ -11,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Iterator
@@ -93,23 +96,25 @@ class DatasetSpec:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-_worker_plant: Plant | None = None
+def _chunk_plant(settings: PlantSettings, material: Material) -> Plant:
+    """The worker process's plant for these settings (built once, reused by its chunks)."""
+    from deepforge_ros.parallel import worker_cached
+
+    return worker_cached(("dataset-plant", settings, material),
+                         lambda: Plant(settings, material))
 
 
-def _init_worker(settings: PlantSettings, material: Material) -> None:
-    global _worker_plant  # one plant per worker process
-    _worker_plant = Plant(settings, material)
-
-
-def _run_chunk(job: tuple[int, list[tuple[int, Strategy]]]) -> tuple[int, dict[str, Any]]:
-    chunk, items = job
-    assert _worker_plant is not None
+def run_chunk(items: list[tuple[int, Strategy]], settings: PlantSettings,
+              material: Material) -> dict[str, Any]:
+    """Simulate one chunk of cycles (a Dask task): the rows of its chunk file, and the cycles
+    that failed with why. Deterministic: a function of its arguments only."""
+    plant = _chunk_plant(settings, material)
     rows: dict[str, list[Any]] = {k: [] for k in ARRAYS}
     failed = []
     for index, strategy in items:
         clock = time.perf_counter()
         try:
-            result = _worker_plant.simulate(strategy)
+            result = plant.simulate(strategy)
         except (MechanicsConvergenceError, ValueError, FloatingPointError) as error:
             failed.append({"cycle_index": index, "error": f"{type(error).__name__}: {error}"})
             continue
@@ -120,7 +125,7 @@ def _run_chunk(job: tuple[int, list[tuple[int, Strategy]]]) -> tuple[int, dict[s
         rows["below_ar3"].append(result.below_ar3)
         rows["die_force_kn"].append(result.die_force_kn.astype(np.float32))
         rows["seconds"].append(time.perf_counter() - clock)
-    return chunk, {"rows": rows, "failed": failed}
+    return {"rows": rows, "failed": failed}
 
 
 def _chunks(strategies: list[Strategy]) -> Iterator[tuple[int, list[tuple[int, Strategy]]]]:
@@ -136,6 +141,11 @@ def _write_npz(path: Path, **arrays: Any) -> None:
     os.replace(tmp, path)
 
 
+def chunk_path(parts: Path, chunk: int) -> Path:
+    """Where a finished chunk is kept until the merge."""
+    return parts / f"chunk_{chunk:05d}.npz"
+
+
 def generate(
     output: Path | str,
     n_cycles: int,
@@ -145,8 +155,29 @@ def generate(
     settings: PlantSettings | None = None,
     progress: bool = True,
     keep_parts: bool = False,
+    scheduler: str | None = None,
+    client: Any = None,
 ) -> dict[str, Any]:
-    """Make (or resume) a dataset; return its metadata with run statistics."""
+    """Make (or resume) a dataset; return its metadata with run statistics.
+
+    Args:
+        output: the ``.npz`` to write; finished chunks are kept in ``<output>.parts/``.
+        n_cycles: cycles in the Latin-hypercube design.
+        seed: seed of the design.
+        workers: worker processes of the local Dask cluster.
+        material, settings: the plant.
+        progress: a progress bar (cycles).
+        keep_parts: keep the chunk files after the merge.
+        scheduler: a running Dask scheduler (``tcp://HOST:8786``) instead of a local cluster.
+        client: an existing ``dask.distributed.Client`` to use (then ``workers`` and
+            ``scheduler`` are ignored).
+
+    Raises:
+        ValueError: ``<output>.parts/`` holds parts of another dataset.
+        deepforge_ros.parallel.ClusterError: the cluster cannot be started or reached.
+    """
+    from deepforge_ros.parallel import Task, cluster, run_tasks
+
     output = Path(output)
     spec = DatasetSpec(n_cycles, seed, material, settings or PlantSettings())
     parts = output.with_name(output.name + ".parts")
@@ -163,26 +194,25 @@ def generate(
         manifest_path.write_text(json.dumps({"fingerprint": fingerprint,
                                              **spec.metadata()}, indent=1, default=str))
     strategies = sample_strategies(n_cycles, seed)
-    todo = [job for job in _chunks(strategies) if not (parts / f"chunk_{job[0]:05d}.npz").exists()]
-    done_cycles = n_cycles - sum(len(items) for _, items in todo)
+    todo = [Task(f"dataset-{fingerprint}-chunk-{chunk:05d}", run_chunk,
+                 (items, spec.settings, spec.material), weight=len(items))
+            for chunk, items in _chunks(strategies) if not chunk_path(parts, chunk).exists()]
+    done_cycles = n_cycles - sum(t.weight for t in todo)
     clock = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=n_cycles, initial=done_cycles, unit="cycle", desc="dataset")
-    ctx = mp.get_context("fork")
-    with ctx.Pool(max(1, workers), initializer=_init_worker,
-                  initargs=(spec.settings, spec.material)) as pool:
-        for chunk, result in pool.imap_unordered(_run_chunk, todo):
-            rows = result["rows"]
-            _write_npz(parts / f"chunk_{chunk:05d}.npz",
-                       failed=np.array(json.dumps(result["failed"])),
-                       **{k: np.array(v) for k, v in rows.items()})
-            if bar is not None:
-                bar.update(len(rows["cycle_index"]) + len(result["failed"]))
-    if bar is not None:
-        bar.close()
+    def keep(task: Task, result: dict[str, Any]) -> None:
+        chunk = int(task.key.rsplit("-", 1)[1])
+        _write_npz(chunk_path(parts, chunk), failed=np.array(json.dumps(result["failed"])),
+                   **{k: np.array(v) for k, v in result["rows"].items()})
+
+    if todo:
+        if client is not None:
+            run_tasks(client, todo, keep, progress=progress, desc="dataset", unit="cycle",
+                      total=n_cycles, initial=done_cycles)
+        else:
+            with cluster(workers, scheduler) as own:
+                run_tasks(own, todo, keep, progress=progress, desc="dataset", unit="cycle",
+                          total=n_cycles, initial=done_cycles)
     meta = _merge(output, parts, strategies, spec)
     meta["wall_time_s"] = time.perf_counter() - clock
     meta["cycles_computed_now"] = n_cycles - done_cycles

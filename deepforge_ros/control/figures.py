@@ -1,47 +1,68 @@
-"""Closed-loop figure in the manner of the paper's Fig. 12: per scenario, the final grain-size
-field of the planned (nominal), the disturbed (open-loop) and the corrected (MPC) strategy,
-each judged on the plant, with field A outlined."""
+"""Closed-loop figure in the manner of the paper's Fig. 12: per scenario (rows), the final
+grain-size field of each controller (columns: the nominal recipe blind to the disturbance, the
+MPC on the soft sensor, the oracle on the plant), each judged on the plant, on the one fixed
+grain scale, with field A dashed and its violating nodes marked."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
-from deepforge_ros.plots import outline_field_a
+from deepforge_ros import plots
 from deepforge_ros.spec import PartSpec
 
+COLUMN_TITLES = {"open-loop": "open loop (nominal recipe, blind to the disturbance)",
+                 "mpc": "MPC (soft sensor in the loop)",
+                 "oracle": "oracle (exhaustive search on the plant)"}
 
-def plot_corrections(path: Path, report: dict[str, Any], spec: PartSpec,
-                     max_rows: int = 4) -> None:
+
+def _scenario_label(scenario: Any) -> str:
+    forced = scenario.forced_first_wait_s
+    wait = "no forced wait" if forced is None else f"wait 1 forced to {forced:g} s"
+    return (f"{scenario.name}\noven {scenario.oven_temperature_c:g} C, transport "
+            f"{scenario.transport_time_s:g} s,\n{wait}, IR noise {scenario.ir_noise_k:g} K")
+
+
+def plot_corrections(path: Path | str | None, report: dict[str, Any], spec: PartSpec,
+                     max_rows: int = 4) -> Figure:
+    """The first ``max_rows`` scenarios of a suite report (``run_suite``'s ``_results``) under
+    every controller it holds; saved to ``path`` when given.
+
+    Returns:
+        The ``matplotlib.figure.Figure``.
+    """
     results = report["_results"]
     controllers = [c for c in ("open-loop", "mpc", "oracle") if c in results]
     n_rows = min(max_rows, len(next(iter(results.values()))))
-    fig, axes = plt.subplots(n_rows, len(controllers), figsize=(3.2 * len(controllers),
-                                                               3.6 * n_rows), squeeze=False)
+    n_cols = len(controllers)
+    fig = Figure(figsize=(3.4 * n_cols + 1.6, 3.5 * n_rows + 1.4), layout="constrained")
+    grid = fig.add_gridspec(n_rows, n_cols + 1, width_ratios=(*[1.0] * n_cols, 0.06))
+    image = None
     for i in range(n_rows):
         for j, controller in enumerate(controllers):
             r = results[controller][i]
-            ax = axes[i][j]
-            # Diverging around the limit: green meets it, red exceeds it.
-            limit = spec.grain_size_limit_um
-            image = ax.imshow(r.final_grain_um, origin="lower", aspect="auto", cmap="RdYlGn_r",
-                              vmin=limit - 20.0, vmax=limit + 20.0)
-            outline_field_a(ax, spec, color="black")
-            verdict = "met" if r.spec_met else f"VIOLATED ({r.violating_nodes})"
+            ax = fig.add_subplot(grid[i, j])
+            image = plots.draw_grain(ax, r.final_grain_um, spec)
+            plots.node_axes(ax, xlabel=i == n_rows - 1, ylabel=j == 0)
+            verdict = ("in spec" if r.spec_met
+                       else f"OUT OF SPEC ({r.violating_nodes} nodes)")
             waits = "/".join(f"{w:g}" for w in r.waits_s)
-            ax.set_title(f"{controller}: waits {waits} s\nmax in A {r.max_grain_a_um:.1f} um, "
-                         f"{verdict}", fontsize=8)
-            ax.set_xticks([])
-            ax.set_yticks([])
+            head = f"{COLUMN_TITLES.get(controller, controller)}\n" if i == 0 else ""
+            ax.set_title(f"{head}waits {waits} s; max in A {r.max_grain_a_um:.1f} um, "
+                         f"{verdict}", fontsize=7.5)
             if j == 0:
-                ax.set_ylabel(r.scenario.name, fontsize=7)
-        fig.colorbar(image, ax=axes[i].tolist(), fraction=0.03, label="grain size (um)")
-    fig.suptitle(f"final grain size on the plant (field A dashed, limit "
-                 f"{spec.grain_size_limit_um:g} um)", fontsize=10)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+                ax.annotate(_scenario_label(r.scenario), (-0.34, 0.5),
+                            xycoords="axes fraction", rotation=90, ha="center", va="center",
+                            fontsize=7)
+    assert image is not None
+    plots.grain_colorbar(fig, image, spec, cax=fig.add_subplot(grid[:, n_cols]))
+    fig.legend(handles=plots.legend_handles(spec), loc="outside lower center", ncols=2,
+               fontsize=8)
+    fig.suptitle("final grain size on the plant, one row per disturbed workpiece\n"
+                 "(node grid: axis at the left, lower die at the bottom; limit "
+                 f"{spec.grain_size_limit_um:g} um in field A)", fontsize=9)
+    if path is not None:
+        fig.savefig(path, dpi=100)
+    return fig

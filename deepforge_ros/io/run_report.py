@@ -202,49 +202,111 @@ def _fmt_stats(stats: dict[str, float]) -> str:
     return f"median {stats['median']:.1f} ms, p99 {stats['p99']:.1f} ms (n={stats['n']})"
 
 
-def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None = None) -> None:
-    """Per cycle: true final grain size, the soft sensor's prediction, their difference
-    (field A outlined), and the waits applied."""
-    import matplotlib.pyplot as plt
+WAIT_COLORS = {"mpc": "tab:blue", "forced": "tab:orange", "default": "grey"}
+WAIT_LABELS = {"mpc": "applied: commanded by the MPC",
+               "forced": "applied: forced (disturbance / press)",
+               "default": "applied: press default (no valid command)"}
 
-    from deepforge_ros.plots import outline_field_a
+
+def wait_source(cycle: CycleReport, k: int) -> str:
+    """Where wait k's applied time came from: ``forced``, ``default`` or ``mpc``."""
+    if "forced" in cycle.wait_sources.get(k, ""):
+        return "forced"
+    return "default" if cycle.default_waits.get(k) else "mpc"
+
+
+def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None = None) -> Any:
+    """Per cycle (one row each): true final grain size, the soft sensor's estimate, their
+    difference, and the waits applied with their source and the MPC's command.
+
+    Every grain image is on the one fixed scale of ``deepforge_ros.grain_map`` (shared by all
+    rows), with field A dashed, an ``x`` on nodes of A above the limit and the limit on the
+    colour bar; the differences share one symmetric scale. Saved to ``path`` when given.
+
+    Returns:
+        The ``matplotlib.figure.Figure``.
+
+    Raises:
+        ValueError: no completed cycle with ground truth in ``presses``.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from deepforge_ros import plots
 
     spec = spec or load_spec()
     cycles = [c for p in presses.values() for c in p.cycles.values()
               if layout.N_STROKES in c.truth]
     if not cycles:
         raise ValueError("no completed cycle with ground truth in the bag")
-    fig, axes = plt.subplots(len(cycles), 4, figsize=(13, 3.6 * len(cycles)), squeeze=False)
-    for row, cycle in zip(axes, cycles, strict=True):
+    n = len(cycles)
+    fig = Figure(figsize=(15, 3.3 * n + 1.3), layout="constrained")
+    grid = fig.add_gridspec(n, 8, width_ratios=(1, 1, 0.06, 0.12, 1, 0.06, 0.12, 1.05))
+    fields = []
+    for cycle in cycles:
         true = cycle.truth[layout.N_STROKES].data[layout.GRAIN_SIZE]
         pred = cycle.predicted.get(layout.N_STROKES)
         predicted: npt.NDArray[np.float32] = (pred.data[layout.GRAIN_SIZE] if pred is not None
                                               else np.full_like(true, np.nan))
-        vmin, vmax = float(np.nanmin([true.min(), np.nanmin(predicted)])), float(
-            np.nanmax([true.max(), np.nanmax(predicted)]))
-        for ax, data, title in ((row[0], true, "true final grain size (um)"),
-                                (row[1], predicted, "soft sensor (um)")):
-            image = ax.imshow(data, origin="lower", aspect="auto", cmap="inferno", vmin=vmin,
-                              vmax=vmax)
-            fig.colorbar(image, ax=ax, fraction=0.08)
-            outline_field_a(ax, spec)
-            ax.set_title(title, fontsize=9)
-        diff = predicted - true
-        lim = float(np.nanmax(np.abs(diff))) if np.isfinite(diff).any() else 1.0
-        image = row[2].imshow(diff, origin="lower", aspect="auto", cmap="RdBu_r", vmin=-lim,
-                              vmax=lim)
-        fig.colorbar(image, ax=row[2], fraction=0.08)
-        outline_field_a(row[2], spec, "black")
-        row[2].set_title("soft sensor - true (um)", fontsize=9)
-        waits = [cycle.applied_waits_s.get(k, 0.0) for k in range(1, layout.N_STROKES + 1)]
-        colors = ["tab:orange" if "forced" in cycle.wait_sources.get(k, "")
-                  else "grey" if cycle.default_waits.get(k) else "tab:blue"
-                  for k in range(1, layout.N_STROKES + 1)]
-        row[3].bar(["wt1", "wt2", "wt3"], waits, color=colors)
+        fields.append((true, predicted))
+    diffs = np.array([p - t for t, p in fields])
+    lim = float(np.nanmax(np.abs(diffs))) if np.isfinite(diffs).any() else 1.0
+    lim = max(0.5, float(np.ceil(lim * 2.0) / 2.0))  # one symmetric scale for every row
+    wait_max = layout.WAIT_TIME_S.high
+    for i, (cycle, (true, predicted)) in enumerate(zip(cycles, fields, strict=True)):
+        last = i == n - 1
+        ax_true, ax_pred, ax_diff, ax_wait = (fig.add_subplot(grid[i, j]) for j in (0, 1, 4, 7))
         met = spec.met(true)
-        row[3].set_title(f"waits applied (s): {'in spec' if met else 'OUT OF SPEC'}, "
-                         f"max A {true[spec.mask].max():.1f} um", fontsize=9)
-        row[0].set_ylabel(f"{cycle.workpiece_id}\n{cycle.scenario[:40]}", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        verdict = "in spec" if met else f"OUT OF SPEC ({spec.violations(true)} nodes)"
+        for ax, data, title in (
+                (ax_true, true, f"true final grain size (FE plant)\nmax in A "
+                                f"{true[spec.mask].max():.1f} um: {verdict}"),
+                (ax_pred, predicted, "soft sensor's estimate after the quench\nmax in A "
+                                     f"{np.nanmax(predicted[spec.mask]):.1f} um")):
+            image = plots.draw_grain(ax, data, spec)
+            ax.set_title(title, fontsize=8)
+            plots.node_axes(ax, xlabel=last, ylabel=ax is ax_true)
+        diff_image = ax_diff.imshow(predicted - true, origin="lower", aspect="auto",
+                                    cmap="RdBu_r", vmin=-lim, vmax=lim)
+        plots.outline_field_a(ax_diff, spec)
+        ax_diff.set_title("soft sensor - true (um)", fontsize=8)
+        plots.node_axes(ax_diff, xlabel=last, ylabel=False)
+        if i == 0:
+            plots.grain_colorbar(fig, image, spec, cax=fig.add_subplot(grid[:, 2]))
+            bar = fig.colorbar(diff_image, cax=fig.add_subplot(grid[:, 5]))
+            bar.set_label("soft sensor - true (um), all rows", fontsize=8)
+            bar.ax.tick_params(labelsize=7)
+        steps = range(1, layout.N_STROKES + 1)
+        waits = [cycle.applied_waits_s.get(k, 0.0) for k in steps]
+        sources = [wait_source(cycle, k) for k in steps]
+        x = np.arange(layout.N_STROKES)
+        ax_wait.bar(x, waits, color=[WAIT_COLORS[s] for s in sources], width=0.6)
+        for xi, wait in zip(x, waits, strict=True):
+            ax_wait.text(xi, wait + 1.0, f"{wait:g}", ha="center", fontsize=7)
+        commanded = [(xi, c.wait_time_s) for xi, k in zip(x, steps, strict=True)
+                     if (c := cycle.commands.get(k)) is not None]
+        if commanded:
+            ax_wait.plot(*zip(*commanded, strict=True), linestyle="none", marker="_",
+                         markersize=26, markeredgewidth=2.2, color="black")
+        ax_wait.set_xticks(x, [f"wait {k}" for k in steps], fontsize=7)
+        ax_wait.set_ylim(0.0, wait_max + 6.0)
+        ax_wait.set_yticks(range(0, int(wait_max) + 1, 10))
+        ax_wait.tick_params(labelsize=7)
+        ax_wait.set_ylabel("wait time (s)", fontsize=8)
+        ax_wait.grid(axis="y", alpha=0.3)
+        ax_wait.set_title("waits: applied (bar), MPC's command (black line)", fontsize=8)
+        scenario = cycle.scenario if len(cycle.scenario) <= 44 else cycle.scenario[:43] + "~"
+        ax_true.annotate(f"{cycle.workpiece_id}\n{scenario}", (-0.3, 0.5),
+                         xycoords="axes fraction", rotation=90, ha="center", va="center",
+                         fontsize=8)
+    handles = [*plots.legend_handles(spec),
+               *(Patch(color=WAIT_COLORS[s], label=WAIT_LABELS[s]) for s in WAIT_COLORS),
+               Line2D([], [], linestyle="none", marker="_", markersize=14,
+                            markeredgewidth=2.2, color="black", label="MPC's command")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, fontsize=8)
+    fig.suptitle("deepforge run: final grain size per part (node grid: axis at the left, "
+                 "lower die at the bottom) and the waits applied", fontsize=10)
+    if path is not None:
+        fig.savefig(path, dpi=100)
+    return fig

@@ -179,33 +179,49 @@ def pick_cases(pred: torch.Tensor, true: torch.Tensor, ks: np.ndarray,
     return list(dict.fromkeys(cases))
 
 
-def plot_cases(path: Path | str, pred: torch.Tensor, true: torch.Tensor, cases: list[int],
-               cycles: np.ndarray, ks: np.ndarray) -> None:
-    """Like the paper's Fig. 9: per case a row of predicted, true and |error| fields."""
-    from deepforge_ros.plots import TITLES, draw_fields, plt
+def plot_cases(path: Path | str | None, pred: torch.Tensor, true: torch.Tensor,
+               cases: list[int], cycles: np.ndarray, ks: np.ndarray) -> Any:
+    """Like the paper's Fig. 9: per case a row of predicted, true and |error| fields.
+
+    Predicted and true share a colour scale per channel (the grain size the fixed scale of
+    ``deepforge_ros.grain_map``, with the limit, field A and violating nodes); saved to
+    ``path`` when given.
+
+    Returns:
+        The ``matplotlib.figure.Figure``.
+    """
+    from matplotlib.figure import Figure
+
+    from deepforge_ros.plots import TITLES, draw_fields, legend_handles
     from deepforge_ros.spec import load_spec
 
     spec = load_spec()
     n_rows = 3 * len(cases)
-    fig, axes = plt.subplots(n_rows, layout.N_CHANNELS, figsize=(20, 2.9 * n_rows),
-                             squeeze=False)
+    fig = Figure(figsize=(20, 2.9 * n_rows + 0.5))
+    axes = fig.subplots(n_rows, layout.N_CHANNELS, squeeze=False)
     for i, sample in enumerate(cases):
-        label = f"cycle {int(cycles[sample])}, k = {int(ks[sample])}"
+        label = (f"cycle {int(cycles[sample])}, after stroke {int(ks[sample])}'s wait "
+                 "(rows: predicted, true, |error|)")
         error = (pred[sample] - true[sample]).abs().numpy()
         for j, (kind, state) in enumerate((("predicted", pred[sample].numpy()),
-                                           ("true", true[sample].numpy()),
+                                           ("true (FE plant)", true[sample].numpy()),
                                            ("|error|", error))):
             titles = [f"{kind}: {t}" for t in TITLES]
-            draw_fields(axes[3 * i + j], state, spec if kind != "|error|" else None, titles)
+            draw_fields(axes[3 * i + j], state, spec, titles, labels=j == 2,
+                        grain_scale=kind != "|error|")
         for channel in range(layout.N_CHANNELS):  # predicted and true on one colour scale
+            if channel == layout.GRAIN_SIZE:
+                continue  # already on the fixed grain scale
             both = torch.stack((pred[sample, channel], true[sample, channel]))
             for j in (0, 1):
                 axes[3 * i + j][channel].images[0].set_clim(float(both.min()),
                                                             float(both.max()))
         axes[3 * i][0].annotate(label, (0, 1.25), xycoords="axes fraction", fontsize=10,
                                 fontweight="bold")
+    fig.legend(handles=legend_handles(spec), loc="lower center", ncols=2, fontsize=9)
     # Fixed spacing: tight_layout over 72 axes (fields + colour bars) costs seconds.
-    fig.subplots_adjust(left=0.035, right=0.985, bottom=0.3 / n_rows, top=1 - 0.35 / n_rows,
+    fig.subplots_adjust(left=0.035, right=0.985, bottom=0.45 / n_rows, top=1 - 0.35 / n_rows,
                         wspace=0.45, hspace=0.55)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    if path is not None:
+        fig.savefig(path, dpi=90)
+    return fig
