@@ -27,13 +27,15 @@ import numpy as np
 import numpy.typing as npt
 from scipy.stats import qmc
 
+from deepforge_ros import dataset as contract
 from deepforge_ros import layout
+from deepforge_ros.dataset import Dataset, load
 from sim_plant.material import DEFAULT_MATERIAL, Material
 from sim_plant.mechanics import MechanicsConvergenceError
 from sim_plant.process import Plant, PlantSettings, Strategy
 
 FloatArray = npt.NDArray[np.float64]
-FORMAT_VERSION = 2  # 2: observed_contours_c
+FORMAT_VERSION = contract.FORMAT_VERSION  # the file format: deepforge_ros.dataset
 CHUNK_SIZE = 10
 # Per-cycle arrays of a chunk file (merged in cycle order into the dataset).
 ARRAYS = ("cycle_index", "contours_c", "observed_contours_c", "states", "below_ar3",
@@ -241,56 +243,13 @@ def _merge(output: Path, parts: Path, strategies: list[Strategy],
     meta["failed_cycles"] = failed
     meta["n_valid"] = len(index)
     meta["seconds_per_cycle_median"] = float(np.median(merged.pop("seconds")))
-    _write_npz(
-        output,
-        oven_temperature_c=np.array([s.oven_temperature_c for s in chosen]),
-        transport_time_s=np.array([s.transport_time_s for s in chosen]),
-        upsetting_times_s=np.array([s.upsetting_times_s for s in chosen]),
-        wait_times_s=np.array([s.wait_times_s for s in chosen]),
-        metadata=np.array(json.dumps(meta, default=str)),
+    return contract.write(output, {
+        "oven_temperature_c": np.array([s.oven_temperature_c for s in chosen]),
+        "transport_time_s": np.array([s.transport_time_s for s in chosen]),
+        "upsetting_times_s": np.array([s.upsetting_times_s for s in chosen]),
+        "wait_times_s": np.array([s.wait_times_s for s in chosen]),
         **merged,
-    )
-    return meta
+    }, dict(meta, producer="sim_plant"))
 
 
-@dataclass(frozen=True)
-class Dataset:
-    """A loaded dataset (arrays in memory)."""
-
-    oven_temperature_c: FloatArray
-    transport_time_s: FloatArray
-    upsetting_times_s: FloatArray
-    wait_times_s: FloatArray
-    contours_c: npt.NDArray[np.float32]
-    observed_contours_c: npt.NDArray[np.float32]
-    states: npt.NDArray[np.float32]
-    below_ar3: npt.NDArray[np.bool_]
-    cycle_index: npt.NDArray[np.int64]
-    metadata: dict[str, Any]
-    sha256: str
-
-    def __len__(self) -> int:
-        return len(self.cycle_index)
-
-
-def load(path: Path | str) -> Dataset:
-    """Load a dataset file; errors name the file and what is wrong with it."""
-    path = Path(path)
-    try:
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        with np.load(path) as data:
-            return Dataset(
-                oven_temperature_c=data["oven_temperature_c"],
-                transport_time_s=data["transport_time_s"],
-                upsetting_times_s=data["upsetting_times_s"],
-                wait_times_s=data["wait_times_s"],
-                contours_c=data["contours_c"],
-                observed_contours_c=data["observed_contours_c"],
-                states=data["states"],
-                below_ar3=data["below_ar3"],
-                cycle_index=data["cycle_index"],
-                metadata=json.loads(str(data["metadata"])),
-                sha256=digest,
-            )
-    except (OSError, KeyError, ValueError) as error:
-        raise ValueError(f"cannot read dataset {path}: {error}") from error
+__all__ = ["Dataset", "DatasetSpec", "generate", "load", "sample_strategies"]

@@ -28,9 +28,8 @@ import numpy.typing as npt
 import torch
 
 from deepforge_ros import layout
+from deepforge_ros.dataset import Dataset, load
 from deepforge_ros.model.network import N_CONTOURS, N_STRATEGY_COLS, N_STRATEGY_ROWS
-from sim_plant.dataset import Dataset, load
-from sim_plant.process import Strategy
 
 FloatArray = npt.NDArray[np.float32]
 BoolArray = npt.NDArray[np.bool_]
@@ -66,12 +65,8 @@ def select_contours(dataset: Dataset, key: str | None = None) -> tuple[str, Floa
 
 
 def strategy_rows(dataset: Dataset) -> FloatArray:
-    """(N, 3, 3) strategy rows per cycle, exactly as ``Strategy.rows()`` builds them."""
-    rows = [Strategy(float(dataset.oven_temperature_c[i]), float(dataset.transport_time_s[i]),
-                     tuple(dataset.upsetting_times_s[i]), tuple(dataset.wait_times_s[i])).rows()
-            for i in range(len(dataset))]
-    return np.asarray(rows, dtype=np.float32).reshape(len(dataset), N_STRATEGY_ROWS,
-                                                      N_STRATEGY_COLS)
+    """(N, 3, 3) strategy rows per cycle, by the contract's rule (``Dataset.strategy_rows``)."""
+    return dataset.strategy_rows().reshape(len(dataset), N_STRATEGY_ROWS, N_STRATEGY_COLS)
 
 
 # --------------------------------------------------------------------------- samples
@@ -382,6 +377,9 @@ def prepare(dataset: Dataset | Path | str, contour_key: str | None = None, split
         "contour_key": key,
         "material_preset": meta.get("material_preset"),
         "code_version": meta.get("code_version"),
+        "format_version": dataset.format_version,
+        "content_sha256": dataset.content_sha256,
+        "producer": meta.get("producer"),
         "split_seed": int(split_seed),
         "fractions": [float(f) for f in fractions],
         "split_cycles": {name: [int(c) for c in ids] for name, ids in cycles.items()},

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 
 from deepforge_ros import layout
+from deepforge_ros.dataset import Dataset
 from deepforge_ros.model.checkpoint import Checkpoint, load_checkpoint
 from deepforge_ros.model.data import Normalization, TensorSet, concat_tensors, prepare
 from deepforge_ros.model.network import DeepForgeNet
-from sim_plant.dataset import Dataset
 
 DEFAULT_NOISE_K = 5.0
 

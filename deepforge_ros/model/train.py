@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from deepforge_ros import layout
+from deepforge_ros.dataset import Dataset
 from deepforge_ros.model import evaluate as evaluation
 from deepforge_ros.model.checkpoint import save_checkpoint
 from deepforge_ros.model.data import Augmentation, ContourNorm, Prepared, TensorSet, prepare
@@ -36,7 +37,6 @@ from deepforge_ros.model.network import (
     build_network,
     parameter_count,
 )
-from sim_plant.dataset import Dataset
 
 LrSchedule = Literal["none", "plateau", "cosine"]
 RESUME_FORMAT = "deepforge-train-resume"
