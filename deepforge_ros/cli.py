@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "the closed loop as a ROS 2 graph of processes, recorded to a bag"),
     "replay": ("replay", "play a recorded bag back onto the graph with its timing and /clock"),
     "bag-info": ("bag_info", "what a recorded bag holds (like ros2 bag info)"),
+    "keys": ("keys", "generate the key pair the controller signs its commands with"),
 }
 
 

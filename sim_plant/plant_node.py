@@ -7,6 +7,14 @@ commands it receives (``press/wait_time_cmd``) through ``CommandGate``: bounds, 
 stroke and lateness checks; a rejected or missing command leaves the safe default in force,
 with a warning on ``/diagnostics``.
 
+Authentication: with ``command_public_keys`` (the controller's Ed25519 public key files) the
+press applies only commands signed by one of them, each sequence number once (unsigned, forged,
+changed or replayed commands are rejected with the reason, an ERROR on ``/diagnostics``). The
+rejections are also recorded in the detail of the next ``WAIT_END`` (or ``QUENCH``) event.
+Without keys it runs, and warns on every status that commands are not authenticated. Every
+``diagnostics_period_s`` it checks the graph: a second publisher of ``press/wait_time_cmd`` or
+a second node with the controller's name is an ERROR.
+
 Time: the plant owns the sim clock. ``mode: realtime`` advances it at ``real_time_factor`` x
 wall time (ticks at ``clock_rate_hz``); the FE computations themselves take no sim time.
 ``mode: lockstep`` (tests) jumps the clock and, before each wait, holds until the command for
@@ -27,12 +35,19 @@ from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
 from deepforge_ros.control.closed_loop import SUITES, Scenario
-from deepforge_ros.graph import topics
+from deepforge_ros.graph import auth, topics
 from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Phase, Source
-from deepforge_ros.graph.press import CommandGate, PressLimits
+from deepforge_ros.graph.press import (
+    NOT_AUTHENTICATED_WARNING,
+    CommandGate,
+    PressLimits,
+    is_authentication_failure,
+    wait_end_detail,
+)
 from deepforge_ros.ir.image import ENCODINGS
 from deepforge_ros.nodes import convert
 from deepforge_ros.nodes.common import (
+    ERROR,
     OK,
     WARN,
     DeepForgeNode,
@@ -82,6 +97,9 @@ PARAMS = (
           0.0, 600.0),
     Param("exit_when_done", "shut the node down after the last cycle"),
     Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
+    Param("command_public_keys", "Ed25519 public key files of the controller(s) whose signed "
+          "commands are applied, comma-separated; empty = commands are not authenticated",
+          read_only=True),
 )
 
 
@@ -91,15 +109,19 @@ class PlantNode(DeepForgeNode):
         from sim_plant.process import Plant
 
         self.plant = Plant()
-        self.gate = CommandGate(self._limits(self.values()))
+        keys = auth.load_public_keys(auth.split_paths(str(self.param("command_public_keys"))))
+        self.gate = CommandGate(self._limits(self.values()),
+                                auth.CommandVerifier(keys) if keys else None)
+        self.rejections: list[str] = []  # since the last WAIT_END / QUENCH: go into its detail
+        self.graph_problem = ""
         self.lock = threading.Condition()
         self.sim_ns = time.time_ns()
         self.wait_start_ns: int | None = None
         self.stroke_start_wall = 0.0
         self.answered: set[tuple[str, int]] = set()
         self.latencies_ms: list[float] = []
-        self.counts = {"cycles": 0, "commands": 0, "rejected": 0, "defaults": 0,
-                       "waits_without_command": 0}
+        self.counts = {"cycles": 0, "commands": 0, "rejected": 0, "unauthenticated": 0,
+                       "defaults": 0, "waits_without_command": 0}
         self.last_rejection = ""
         self.stop = threading.Event()
         self.done = threading.Event()
@@ -119,6 +141,12 @@ class PlantNode(DeepForgeNode):
         # Workpiece ids stay unique across restarts of the press: a controller that kept the
         # history of "press1-000001" must not take a new billet for that finished one.
         self.session = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        if keys:
+            self.get_logger().info(f"commands are authenticated: trusted key id(s) "
+                                   f"{', '.join(sorted(keys))}")
+        else:
+            self.get_logger().warning(f"{NOT_AUTHENTICATED_WARNING}: no command_public_keys "
+                                      "configured, any participant on the domain can set a wait")
         self.worker = threading.Thread(target=self._run, name="press-cycles", daemon=True)
         self.worker.start()
 
@@ -158,9 +186,12 @@ class PlantNode(DeepForgeNode):
             self.counts["commands"] += 1
             elapsed = (None if self.wait_start_ns is None
                        else (self.sim_ns - self.wait_start_ns) / NS)
-            reason = self.gate.offer(command, elapsed)
+            reason = self.gate.offer(command, elapsed, self.sim_ns)
+            forged = is_authentication_failure(reason)
             key = (command.workpiece_id, command.stroke_index)
-            if key == (self.gate.workpiece_id, self.gate.stroke_index):
+            if reason is not None:
+                self.rejections.append(reason)
+            if key == (self.gate.workpiece_id, self.gate.stroke_index) and not forged:
                 if key not in self.answered:
                     self.latencies_ms.append((time.perf_counter() - self.stroke_start_wall)
                                              * 1000.0)
@@ -169,9 +200,15 @@ class PlantNode(DeepForgeNode):
             self.lock.notify_all()
         if reason is not None:
             self.counts["rejected"] += 1
+            self.counts["unauthenticated"] += forged
             self.last_rejection = reason
-            self.get_logger().warning(f"command rejected: {reason}")
-            self.diagnose(WARN, f"command rejected: {reason}", self._values(), "commands")
+            text = (f"command rejected: {reason} (for {command.workpiece_id[:80]!r} wait "
+                    f"{command.stroke_index})")
+            if forged:
+                self.get_logger().error(text)
+            else:
+                self.get_logger().warning(text)
+            self.diagnose(ERROR if forged else WARN, text, self._values(), "commands")
 
     # ------------------------------------------------------------------ time
     def _publish_clock(self) -> None:
@@ -329,9 +366,15 @@ class PlantNode(DeepForgeNode):
             self.plant.wait(state, applied.wait_time_s)
             self._truth(workpiece, k, state)
             self._event(workpiece, k, Phase.WAIT_END, scenario, applied.wait_time_s, is_default,
-                        detail)
+                        wait_end_detail(detail, self._take_rejections()))
         self._frame(camera, state)
-        self._event(workpiece, layout.N_STROKES, Phase.QUENCH, scenario)
+        self._event(workpiece, layout.N_STROKES, Phase.QUENCH, scenario,
+                    detail=wait_end_detail("", self._take_rejections()))
+
+    def _take_rejections(self) -> list[str]:
+        with self.lock:
+            out, self.rejections = self.rejections, []
+        return out
 
     # ------------------------------------------------------------------ status
     def _values(self) -> dict[str, Any]:
@@ -347,9 +390,44 @@ class PlantNode(DeepForgeNode):
         self.get_logger().warning(text)
         self.diagnose(WARN, text, self._values(), "commands")
 
+    def diagnose(self, level: int | bytes, message: str, values: dict[str, Any] | None = None,
+                 what: str = "") -> None:
+        """Every status of an unauthenticated press is at least a WARN and says so."""
+        if not self.gate.authenticated:
+            level = max(_level(level), _level(WARN))
+            message = f"{message}; {NOT_AUTHENTICATED_WARNING}"
+        super().diagnose(level, message, values, what)
+
+    def graph_check(self) -> str:
+        """What is wrong with the command path's graph ("" = nothing): more than one publisher
+        of the press's command topic, or more than one node with the controller's name."""
+        problems = []
+        publishers = self.get_publishers_info_by_topic(self.command_topic)
+        if len(publishers) > 1:
+            names = sorted(f"{p.node_namespace.rstrip('/')}/{p.node_name}" for p in publishers)
+            problems.append(f"{len(publishers)} publishers on {self.command_topic}: "
+                            f"{', '.join(names)}")
+        ns = self.get_namespace()
+        controllers = sum(1 for name, space in self.get_node_names_and_namespaces()
+                          if name == topics.MPC_NODE and space == ns)
+        if controllers > 1:
+            problems.append(f"{controllers} nodes named {ns.rstrip('/')}/{topics.MPC_NODE}")
+        return "; ".join(problems)
+
     def on_diagnostics(self) -> None:
+        problem = self.graph_check()
+        if problem != self.graph_problem:
+            if problem:
+                self.get_logger().error(f"command path: {problem}")
+            elif self.graph_problem:
+                self.get_logger().info("command path: one publisher again")
+            self.graph_problem = problem
+        if problem:
+            self.diagnose(ERROR, f"command path: {problem}", self._values(), "graph")
         level = (WARN if self.counts["rejected"] or self.counts["defaults"]
                  or self.counts["waits_without_command"] else OK)
+        if self.counts["unauthenticated"] or problem:
+            level = ERROR
         self.diagnose(level, "cycles done" if self.done.is_set() else "running",
                       self._values())
 
@@ -359,6 +437,10 @@ class PlantNode(DeepForgeNode):
             self.lock.notify_all()
         self.worker.join(timeout=5.0)
         super().close()
+
+
+def _level(level: int | bytes) -> int:
+    return level[0] if isinstance(level, bytes) else int(level)
 
 
 def _three(value: float) -> tuple[float, float, float]:

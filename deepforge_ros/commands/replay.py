@@ -18,7 +18,11 @@ names.
 
 ``--rerun`` re-runs the soft sensor and the MPC offline on the recorded IR frames and events
 (the nodes' own logic, ``deepforge_ros.graph.rerun``) and diffs the contours, fields and
-commands against the recorded ones: identical for the same checkpoint and settings.
+commands against the recorded ones: identical for the same checkpoint and settings. It also
+checks that the press applied the controller's commands (the waits of the recorded
+``WAIT_END`` events against the commands whose signature verifies with ``--public-key``, by
+default the bag directory's ``controller.pub`` that ``deepforge run`` leaves there) and lists
+every command the press rejected; exit status 1 on any difference or rejection.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import sys
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from deepforge_ros.graph import topics
@@ -70,6 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--rerun: counts per kelvin of 16UC1/mono16 frames")
     parser.add_argument("--raw-offset", type=float, default=1000.0,
                         help="--rerun: count that reads 0 C in 16UC1/mono16 frames")
+    parser.add_argument("--public-key", action="append", default=[], metavar="FILE",
+                        help="--rerun: the controller's public key file (repeatable); only "
+                        "commands it verifies count as the controller's (default: "
+                        "controller.pub in the bag directory, if there)"),
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -275,22 +284,35 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
     inputs (``recorded_inputs``: IR frames and press events, in log-time order) through the
     nodes' own logic (``deepforge_ros.graph.rerun``) and diff contours, fields and wait-time
     commands against the recorded ones."""
+    from deepforge_ros.graph import auth
     from deepforge_ros.graph.rerun import RerunSettings, rerun
     from deepforge_ros.model.inference import SoftSensor
 
+    key_files = [Path(f) for f in getattr(args, "public_key", [])]
+    if not key_files:
+        folder = Path(reader.path)
+        beside = (folder if folder.is_dir() else folder.parent) / auth.RUN_PUBLIC_KEY_NAME
+        key_files = [beside] if beside.is_file() else []
+    keys = auth.load_public_keys(key_files)  # KeyFileError is a ValueError: one line, exit 2
     sensor = SoftSensor.load(args.checkpoint or None)
     settings = RerunSettings(raw_scale=args.raw_scale, raw_offset=args.raw_offset)
     stream = ((*(topics.split_name(message.topic) or ("", message.topic)), decoded,
                message.log_time_ns) for message, decoded in recorded_inputs(reader))
-    result = rerun(stream, sensor, settings)
+    result = rerun(stream, sensor, settings, keys or None)
     result["bag"] = str(reader.path)
+    result["public_keys"] = [str(f) for f in key_files]
     return result
 
 
 def format_rerun(result: dict[str, Any]) -> str:
     """The diff as a table: one line per decision."""
+    from deepforge_ros.graph.audit import format_audit
+
+    applied = result.get("applied_as_commanded", True)
     lines = [f"re-run of {result['bag']} with model {result['model_id']}: "
-             f"{'identical' if result['identical'] else 'DIFFERENT'}"]
+             f"{'identical' if result['identical'] else 'DIFFERENT'}; the press "
+             + ("applied the controller's commands" if applied else
+                "did NOT apply exactly the controller's commands (see below)")]
     for namespace, press in result["presses"].items():
         lines.append(f"press {namespace}: contours max diff "
                      f"{press['contours']['max_abs_diff_c']:.3g} C "
@@ -300,6 +322,8 @@ def format_rerun(result: dict[str, Any]) -> str:
             mark = "" if d["same"] else "  <- differs"
             lines.append(f"  {d['workpiece_id']} wait {d['stroke_index']}: recorded "
                          f"{d['recorded']} rerun {d['rerun']}{mark}")
+        if "commands_audit" in press:
+            lines += format_audit(press["commands_audit"])
     return "\n".join(lines)
 
 
@@ -339,7 +363,7 @@ def run(args: argparse.Namespace) -> int:
                 return 2
             print(json.dumps(result, indent=2, default=str) if args.json
                   else format_rerun(result))
-            return 0 if result["identical"] else 1
+            return 0 if result["identical"] and result["applied_as_commanded"] else 1
         try:
             plan = select_topics(reader.summary, args.topics, args.namespace,
                                  clock=not args.no_clock)

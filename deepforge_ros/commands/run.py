@@ -1,7 +1,12 @@
 """`deepforge run`: the closed loop as a ROS 2 graph. The plant, soft sensor, MPC and recorder
 nodes each run as their own OS process on an isolated domain (loopback only) for one or more
 cycles of a scenario; the run is always recorded to ``bags/<run-id>/``; afterwards every process
-is stopped and the bag is read back into a per-cycle summary (and a PNG)."""
+is stopped and the bag is read back into a per-cycle summary (and a PNG).
+
+Commands are authenticated: each run gets a fresh Ed25519 key pair (``graph.auth``); the MPC
+signs with the private key (deleted after the run), the press trusts only the public key, which
+stays in the bag directory as ``controller.pub`` for the report and ``replay --rerun``.
+``--param mpc.signing_key='""' --param plant.command_public_keys='""'`` runs unauthenticated."""
 
 from __future__ import annotations
 
@@ -85,12 +90,17 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"deepforge run: {error}", file=sys.stderr)
         return 2
+    from deepforge_ros.graph import auth
     from deepforge_ros.io.bag import new_run_id
 
     run_id = new_run_id()
     bag_dir = Path(args.bags).resolve() / run_id
     overrides["recorder"]["output_dir"] = str(bag_dir)
     log_dir = bag_dir.parent / f".{run_id}-logs"
+    private_key, public_key, _ = auth.generate_key_pair(log_dir / "keys")
+    for node, name, value in (("mpc", "signing_key", str(private_key)),
+                              ("plant", "command_public_keys", str(public_key))):
+        overrides[node].setdefault(name, value)  # --param may have set them (or "")
     domain, lock = claim_domain()
     print(f"run {run_id}: scenario {args.scenario}, {args.cycles} cycle(s), {args.mode}"
           f"{f' x{args.rtf:g}' if args.mode == 'realtime' else ''}, ROS_DOMAIN_ID {domain} "
@@ -115,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         codes = graph.stop_all(order=("plant", "soft_sensor", "mpc", "recorder"))
         clean_shared_memory()
         lock.close()
+        private_key.unlink(missing_ok=True)  # this run's key: nothing may sign with it later
     failed = {n: c for n, c in codes.items() if c not in (0, -2)}
     for node, c in failed.items():
         print(f"deepforge run: {node} exited with {c}; log: {graph.processes[node].log_path}",
@@ -125,7 +136,12 @@ def run(args: argparse.Namespace) -> int:
         return 1
     logs = bag_dir / "logs"
     log_dir.rename(logs)
-    presses = run_report.read_run(bag_messages(bag_dir))
+    run_key = logs / "keys" / public_key.name  # moved with the logs
+    trusted = [run_key if Path(f) == public_key else Path(f)
+               for f in auth.split_paths(str(overrides["plant"]["command_public_keys"] or ""))]
+    if run_key in trusted:
+        (bag_dir / auth.RUN_PUBLIC_KEY_NAME).write_bytes(run_key.read_bytes())
+    presses = run_report.read_run(bag_messages(bag_dir), auth.load_public_keys(trusted) or None)
     summary = run_report.summarize(presses)
     summary.update(run_id=run_id, bag=str(bag_dir), wall_s=time.monotonic() - clock,
                    exit_codes=codes)

@@ -27,6 +27,7 @@
     graph_wait_s: 60.0
     exit_when_done: false
     diagnostics_period_s: 1.0
+    command_public_keys: ""   # controller public key file(s), comma-separated; "" = unsigned ok
 
 /**/soft_sensor:
   ros__parameters:
@@ -61,6 +62,7 @@
     upsetting_time_s: 0.1
     num_threads: 1
     diagnostics_period_s: 1.0
+    signing_key: ""           # private key file (mode 0600) the commands are signed with; "" = none
 
 /**/recorder:
   ros__parameters:

@@ -34,6 +34,7 @@ class Source(IntEnum):
 
 
 GROUND_TRUTH_MODEL_ID = "fe-plant"
+DETAIL_MAX_CHARS = 500  # a command's ``detail`` as the message carries it (and is signed)
 
 
 @dataclass(frozen=True)
@@ -114,3 +115,8 @@ class Command:
     fallback: bool = False
     detail: str = ""
     extra: dict[str, float] = field(default_factory=dict, compare=False)
+    # Authentication (deepforge_ros.graph.auth): the signing key's id, its sequence number and
+    # the Ed25519 signature over the fields above; empty = unsigned.
+    key_id: str = ""
+    sequence: int = 0
+    signature: bytes = b""

@@ -6,15 +6,33 @@ it is for the workpiece on the press and for the wait now running (or about to r
 consistent with its own plan, within the press's bounds, and not too late (its wait must still
 lie ahead). Anything else is rejected with a reason and changes nothing: the press never
 receives an unsafe command.
+
+With a ``CommandVerifier`` (the public keys of the controllers the press trusts) a command must
+first prove where it comes from: unsigned, unknown key, bad signature (a changed field) and a
+replayed sequence number are all refused before any other check (``UNAUTHENTICATED`` starts
+the reason). Without one, the press applies unsigned commands, and says so
+(``NOT_AUTHENTICATED_WARNING``).
+
+``wait_end_detail`` / ``parse_wait_end_detail`` write and read the ``WAIT_END`` event's detail:
+where the applied wait came from and the commands rejected meanwhile, so the part's record
+holds both.
 """
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from deepforge_ros import layout
+from deepforge_ros.graph.auth import CommandVerifier
 from deepforge_ros.graph.data import Command
+
+UNAUTHENTICATED = "not authenticated: "
+NOT_AUTHENTICATED_WARNING = "commands are not authenticated"
+REJECTED_MARK = "; rejected commands: "
+MAX_REJECTIONS_RECORDED = 20
 
 
 @dataclass(frozen=True)
@@ -46,8 +64,10 @@ class WaitPlan:
 class CommandGate:
     """Validates commands against the workpiece and wait in progress."""
 
-    def __init__(self, limits: PressLimits | None = None) -> None:
+    def __init__(self, limits: PressLimits | None = None,
+                 verifier: CommandVerifier | None = None) -> None:
         self.limits = limits or PressLimits()
+        self.verifier = verifier
         self.workpiece_id = ""
         self.stroke_index = 0
         self.wait: WaitPlan | None = None
@@ -114,15 +134,64 @@ class CommandGate:
                     "of it had passed")
         return None
 
-    def offer(self, command: Command, elapsed_s: float | None) -> str | None:
-        """Apply ``command`` if acceptable; returns the rejection reason, or None."""
-        reason = self.check(command, elapsed_s)
+    @property
+    def authenticated(self) -> bool:
+        """Whether commands must prove their origin (public keys configured)."""
+        return self.verifier is not None
+
+    def authenticate(self, command: Command, now_ns: int | None = None) -> str | None:
+        """Why ``command`` is not the trusted controller's (None: it is, or no keys are
+        configured). Accepting it uses up its sequence number."""
+        if self.verifier is None:
+            return None
+        reason = self.verifier.verify(command, now_ns)
+        return None if reason is None else UNAUTHENTICATED + reason
+
+    def offer(self, command: Command, elapsed_s: float | None, now_ns: int | None = None
+              ) -> str | None:
+        """Apply ``command`` if authentic and acceptable; returns the rejection reason, or
+        None. ``now_ns``: the press's clock, for the stamp window of signed commands."""
+        reason = self.authenticate(command, now_ns) or self.check(command, elapsed_s)
         if reason is not None:
             return reason
         k = command.stroke_index
         self._plan = {k + i: float(w) for i, w in
                       enumerate(command.planned_wait_times_s or (command.wait_time_s,))}
         if self.wait is not None and self.wait.stroke_index == k and not self.wait.forced:
+            origin = (f" (key {command.key_id}, sequence {command.sequence})"
+                      if self.verifier is not None else "")
             self.wait = WaitPlan(self.workpiece_id, k, float(command.wait_time_s), False,
-                                 f"command for wait {k}")
+                                 f"command for wait {k}{origin}")
         return None
+
+
+def is_authentication_failure(reason: str | None) -> bool:
+    """Whether a rejection reason of ``CommandGate.offer`` is a failed authentication."""
+    return bool(reason) and str(reason).startswith(UNAUTHENTICATED)
+
+
+def wait_end_detail(source: str, rejections: Sequence[str]) -> str:
+    """The detail of a ``WAIT_END`` event: ``source`` (the press's own words) and the reasons
+    of the commands rejected since the last such event, as a JSON list after
+    ``REJECTED_MARK`` (at most ``MAX_REJECTIONS_RECORDED``, then a count of the rest)."""
+    if not rejections:
+        return source
+    kept = [r[:300] for r in rejections[:MAX_REJECTIONS_RECORDED]]
+    if len(rejections) > len(kept):
+        kept.append(f"... and {len(rejections) - len(kept)} more")
+    return f"{source}{REJECTED_MARK}{json.dumps(kept)}"
+
+
+def parse_wait_end_detail(detail: str) -> tuple[str, list[str]]:
+    """(source, rejection reasons) of a detail written by ``wait_end_detail``; the source
+    part comes first and is the press's own text, so the first mark is the press's."""
+    head, mark, tail = detail.partition(REJECTED_MARK)
+    if not mark:
+        return detail, []
+    try:
+        reasons = json.loads(tail)
+    except ValueError:
+        return head, [f"unreadable rejection record: {tail[:200]}"]
+    if not isinstance(reasons, list):
+        return head, [f"unreadable rejection record: {tail[:200]}"]
+    return head, [str(r) for r in reasons]

@@ -7,6 +7,12 @@ With the same checkpoint and settings the decisions are identical: what the grap
 reproducible from its bag. With another checkpoint or settings (``--checkpoint``, a retrained
 model) the diff shows what would have changed. Time inside the estimator (the grace period of
 a late frame) runs on the recorded receive times.
+
+It also checks that the press applied what the controller commanded (``graph.audit``): the
+waits in the recorded ``WAIT_END`` events against the controller's recorded commands (only
+those whose signature verifies, when the controller's public key is given), with every
+command the press rejected. ``applied_as_commanded`` is false on any difference, rejection or
+foreign command.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ import numpy as np
 
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
 from deepforge_ros.graph import topics
+from deepforge_ros.graph.audit import CommandAudit
+from deepforge_ros.graph.auth import PublicKeys
 from deepforge_ros.graph.data import Command, Contour, Fields, Frame, Source
 from deepforge_ros.graph.decider import Decider
 from deepforge_ros.graph.estimator import Estimator, Predictor
@@ -32,6 +40,7 @@ NS = 1_000_000_000
 class _Press:
     estimator: Estimator
     decider: Decider
+    audit: CommandAudit
     recorded_commands: dict[tuple[str, int], Command] = field(default_factory=dict)
     recorded_contours: dict[tuple[str, int], Contour] = field(default_factory=dict)
     recorded_fields: dict[tuple[str, int], Fields] = field(default_factory=dict)
@@ -50,9 +59,20 @@ class RerunSettings:
 
 
 def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
-          settings: RerunSettings | None = None) -> dict[str, Any]:
-    """Re-run on (namespace, contract topic name, rclpy message, log time ns) in log order;
-    returns the per-press diff (JSON-ready)."""
+          settings: RerunSettings | None = None,
+          public_keys: PublicKeys | None = None) -> dict[str, Any]:
+    """Re-run on (namespace, contract topic name, rclpy message, log time ns) in log order.
+
+    Args:
+        messages: the recorded messages, decoded, in log-time order.
+        predictor: the soft sensor to re-run with.
+        settings: decoding, extraction and controller settings.
+        public_keys: the controller's public keys; only commands they verify count as the
+            controller's (None: the first command for each wait).
+
+    Returns:
+        The per-press diff and audit (JSON-ready).
+    """
     from deepforge_ros.nodes import convert
 
     s = settings or RerunSettings()
@@ -62,7 +82,8 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
         if namespace not in presses:
             presses[namespace] = _Press(
                 Estimator(predictor, s.extraction),
-                Decider(WaitTimeMPC(predictor, s.mpc), predictor.model_id))
+                Decider(WaitTimeMPC(predictor, s.mpc), predictor.model_id),
+                CommandAudit(public_keys))
         return presses[namespace]
 
     def feed(p: _Press, contours: list[Contour], fields: list[Fields]) -> None:
@@ -88,13 +109,16 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
                                          now), [])
         elif name == topics.PRESS_EVENTS.name:
             event = convert.event_from_msg(msg)
+            p.audit.on_event(event)
             contours, fields = p.estimator.on_event(event, now)
             feed(p, contours, fields)
             for command in p.decider.on_event(event):
                 p.commands[(command.workpiece_id, command.stroke_index)] = command
         elif name == topics.WAIT_TIME_CMD.name:
             command = convert.command_from_msg(msg)
-            p.recorded_commands.setdefault((command.workpiece_id, command.stroke_index), command)
+            if p.audit.on_command(command):
+                p.recorded_commands.setdefault((command.workpiece_id, command.stroke_index),
+                                               command)
         elif name == topics.SURFACE_TEMPERATURE.name:
             contour = convert.contour_from_msg(msg)
             p.recorded_contours.setdefault((contour.workpiece_id, contour.contour_index), contour)
@@ -106,9 +130,12 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
         feed(p, p.estimator.poll(now), [])
     for p in presses.values():
         feed(p, p.estimator.poll(float("inf")), [])
-    diffs = {ns or "/": _diff(p) for ns, p in presses.items()}
+    diffs = {ns or "/": _diff(p) | {"commands_audit": p.audit.result()}
+             for ns, p in presses.items()}
     return {"model_id": predictor.model_id, "presses": diffs,
-            "identical": bool(diffs) and all(d["identical"] for d in diffs.values())}
+            "identical": bool(diffs) and all(d["identical"] for d in diffs.values()),
+            "applied_as_commanded": bool(diffs) and all(d["commands_audit"]["ok"]
+                                                        for d in diffs.values())}
 
 
 def _diff(p: _Press) -> dict[str, Any]:

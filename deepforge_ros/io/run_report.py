@@ -5,6 +5,11 @@ part's verdict on the true final field, and the latencies seen by the recorder.
 Latency here is the recorder's receive time of the command for wait k minus that of the
 STROKE_START k event: event delivery, contour extraction, the MPC's solve and the command's
 delivery, all timed by one clock in one process.
+
+The waits the press applied are checked against the controller's commands
+(``deepforge_ros.graph.audit``): with the controller's public key only the commands whose
+signature verifies count as the controller's; every difference, every command the press
+rejected and every foreign command is listed per press.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ import numpy.typing as npt
 
 from deepforge_ros import layout
 from deepforge_ros.graph import topics
+from deepforge_ros.graph.audit import CommandAudit, format_audit
+from deepforge_ros.graph.auth import PublicKeys
 from deepforge_ros.graph.data import Command, Event, Fields, Phase, Source
 from deepforge_ros.spec import PartSpec, load_spec
 
@@ -84,10 +91,18 @@ class PressReport:
     namespace: str
     cycles: dict[str, CycleReport] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    audit: CommandAudit = field(default_factory=CommandAudit)
 
 
-def read_run(messages: Iterable[tuple[str, str, bytes, int]]) -> dict[str, PressReport]:
-    """Group a run's messages (topic, type, cdr, log time ns) by press and cycle."""
+def read_run(messages: Iterable[tuple[str, str, bytes, int]],
+             public_keys: PublicKeys | None = None) -> dict[str, PressReport]:
+    """Group a run's messages (topic, type, cdr, log time ns) by press and cycle.
+
+    Args:
+        messages: the bag's messages in log-time order.
+        public_keys: the controller's public keys (``auth.load_public_keys``): only commands
+            they verify count as the controller's. None: the first command for a wait does.
+    """
     from rclpy.serialization import deserialize_message
 
     from deepforge_ros.io.msg_types import message_class
@@ -100,7 +115,9 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]]) -> dict[str, Press
         if split is None or split[1].startswith("/"):
             continue  # /clock, /diagnostics (shared by every press of the domain), others
         namespace, name = split
-        press = presses.setdefault(namespace, PressReport(namespace))
+        if namespace not in presses:
+            presses[namespace] = PressReport(namespace, audit=CommandAudit(public_keys))
+        press = presses[namespace]
         press.counts[name] = press.counts.get(name, 0) + 1
         if name not in (topics.PRESS_EVENTS.name, topics.WAIT_TIME_CMD.name,
                         topics.FIELDS.name, topics.GROUND_TRUTH.name):
@@ -108,9 +125,13 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]]) -> dict[str, Press
         cls = classes.setdefault(type_name, message_class(type_name))
         msg = deserialize_message(cdr, cls)
         if name == topics.PRESS_EVENTS.name:
-            _apply_event(press, convert.event_from_msg(msg), log_ns)
+            event = convert.event_from_msg(msg)
+            press.audit.on_event(event)
+            _apply_event(press, event, log_ns)
         elif name == topics.WAIT_TIME_CMD.name:
             command = convert.command_from_msg(msg)
+            if not press.audit.on_command(command):
+                continue  # not the controller's decision (listed by the audit)
             cycle = press.cycles.setdefault(command.workpiece_id,
                                             CycleReport(command.workpiece_id))
             k = command.stroke_index
@@ -148,10 +169,17 @@ def summarize(presses: dict[str, PressReport], spec: PartSpec | None = None) -> 
     for namespace, press in presses.items():
         cycles = [c.summary(spec) for c in press.cycles.values()]
         latencies = [v for c in press.cycles.values() for v in c.latency_ms.values()]
+        audit = press.audit.result()
+        for cycle in cycles:
+            cycle["waits_check"] = [next((w["status"] for w in audit["waits"]
+                                          if w["workpiece_id"] == cycle["workpiece_id"]
+                                          and w["stroke_index"] == k), None)
+                                    for k in range(1, layout.N_STROKES + 1)]
         out["presses"][namespace or "/"] = {
             "cycles": cycles, "message_counts": press.counts,
             "spec_met": sum(bool(c.get("spec_met")) for c in cycles),
             "latency_ms": _stats(latencies),
+            "commands_audit": audit,
         }
     return out
 
@@ -186,6 +214,8 @@ def format_summary(summary: dict[str, Any]) -> str:
                 f"{'/'.join(_fmt(v, 0) for v in c['latency_ms'])}")
             if c["fallbacks"]:
                 lines.append(f"    {c['fallbacks']} fallback plan(s)")
+        if "commands_audit" in press:
+            lines += format_audit(press["commands_audit"])
     return "\n".join(lines)
 
 

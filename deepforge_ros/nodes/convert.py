@@ -12,7 +12,15 @@ from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperatu
 from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
-from deepforge_ros.graph.data import Command, Contour, Event, Fields, Phase, Source
+from deepforge_ros.graph.data import (
+    DETAIL_MAX_CHARS,
+    Command,
+    Contour,
+    Event,
+    Fields,
+    Phase,
+    Source,
+)
 from deepforge_ros.ir.image import encode_raw_counts
 
 NS = 1_000_000_000
@@ -111,7 +119,8 @@ def command_from_msg(msg: WaitTimeCommand) -> Command:
                    float(msg.predicted_cost), float(msg.predicted_violations),
                    float(msg.predicted_wait_cost), float(msg.predicted_max_grain_size_um),
                    float(msg.solve_time_ms), msg.optimizer, msg.model_id, bool(msg.fallback),
-                   msg.detail)
+                   msg.detail, key_id=msg.key_id, sequence=int(msg.sequence),
+                   signature=bytes(msg.signature))
 
 
 def command_to_msg(command: Command, frame_id: str = "press") -> WaitTimeCommand:
@@ -130,7 +139,10 @@ def command_to_msg(command: Command, frame_id: str = "press") -> WaitTimeCommand
     msg.optimizer = command.optimizer
     msg.model_id = command.model_id
     msg.fallback = command.fallback
-    msg.detail = command.detail[:500]
+    msg.detail = command.detail[:DETAIL_MAX_CHARS]
+    msg.key_id = command.key_id
+    msg.sequence = command.sequence
+    msg.signature = command.signature
     return msg
 
 

@@ -4,6 +4,10 @@ Subscribes ``deepforge/surface_temperature``, ``press/events`` and ``deepforge/f
 publishes ``press/wait_time_cmd`` (the wait to apply now, the whole remaining plan, predicted
 cost and grain size, solve time, model id, fallback flag) and ``/diagnostics``. The logic is
 ``deepforge_ros.graph.decider.Decider`` over ``WaitTimeMPC``; this file only adapts it to ROS.
+
+With ``signing_key`` (an Ed25519 private key file, mode 0600: ``deepforge keys generate``) every
+command is signed (``deepforge_ros.graph.auth``): key id, sequence number and signature, which
+the press checks against the public key it trusts. Empty: commands go out unsigned.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperatu
 from deepforge_ros import layout
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
 from deepforge_ros.graph import topics
+from deepforge_ros.graph.auth import CommandSigner
 from deepforge_ros.graph.data import Command
 from deepforge_ros.graph.decider import Decider
 from deepforge_ros.model.inference import SoftSensor
@@ -44,12 +49,16 @@ PARAMS = (
           layout.UPSETTING_TIME_S.low, layout.UPSETTING_TIME_S.high),
     Param("num_threads", "BLAS threads for the rollouts", 1, 16, read_only=True),
     Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
+    Param("signing_key", "Ed25519 private key file (mode 0600) to sign every command with; "
+          "empty = unsigned commands", read_only=True),
 )
 
 
 class MPCNode(DeepForgeNode):
     def __init__(self) -> None:
         super().__init__(topics.MPC_NODE, PARAMS)
+        key_file = str(self.param("signing_key"))
+        self.signer = CommandSigner.from_file(key_file) if key_file else None
         self.sensor = SoftSensor.load(self.param("checkpoint") or None,
                                       num_threads=int(self.param("num_threads")))
         self.spec = load_spec(self.param("spec_file") or DEFAULT_SPEC_FILE)
@@ -66,7 +75,9 @@ class MPCNode(DeepForgeNode):
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
         self._warm_up()  # after the endpoints exist, so discovery runs meanwhile
         self.get_logger().info(f"MPC ready: {self.decider.mpc.settings.optimizer} on model "
-                               f"{self.sensor.model_id}")
+                               f"{self.sensor.model_id}, commands "
+                               + (f"signed with key {self.signer.key_id}" if self.signer
+                                  else "unsigned"))
 
     def _warm_up(self) -> None:
         """One throw-away decision, so the first real one does not pay for torch's lazy
@@ -121,6 +132,8 @@ class MPCNode(DeepForgeNode):
 
     def _send(self, commands: list[Command]) -> None:
         for command in commands:
+            if self.signer is not None:
+                command = self.signer.sign(command)
             self.pub.publish(convert.command_to_msg(command))
             self.counts["commands"] += 1
             self.counts["fallbacks"] += command.fallback
@@ -146,6 +159,7 @@ class MPCNode(DeepForgeNode):
                 "optimizer": self.decider.mpc.settings.optimizer,
                 "solve_time_ms": f"{last.solve_time_ms:.2f}" if last else "nan",
                 "last_fallback": str(last.fallback) if last else "",
+                "signing_key_id": self.signer.key_id if self.signer else "",
                 **self.counts}
 
     def on_diagnostics(self) -> None:

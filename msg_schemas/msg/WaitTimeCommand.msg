@@ -18,3 +18,9 @@ string optimizer                 # "grid", "dual_annealing", ...
 string model_id                  # soft sensor checkpoint the plan was computed with
 bool fallback                    # true: a safe default plan, not an optimized one
 string detail                    # optimizer status, or the reason of a fallback
+
+# Authentication (SECURITY.md): the controller signs every field above plus key_id and sequence
+# with Ed25519; the press applies only commands that verify with a public key it trusts.
+string key_id                    # signing key: first 8 bytes of SHA-256(public key), hex; "" unsigned
+uint64 sequence                  # per key, increasing with every command (a replay repeats one)
+uint8[] signature                # Ed25519 signature (64 bytes) of the canonical encoding; empty = none
