@@ -40,7 +40,7 @@ NODE_XLABEL = "radial node: 0 = axis, 10 = surface"
 NODE_YLABEL = "axial node: 0 = lower die, 20 = upper"
 X_TICKS = tuple(range(0, layout.N_COLS, 2))
 Y_TICKS = tuple(range(0, layout.N_ROWS, 4))
-VIOLATION_MARKER = {"marker": "x", "color": "black", "markersize": 4.5, "markeredgewidth": 1.1,
+VIOLATION_MARKER = {"marker": "x", "color": "black", "markersize": 6.0, "markeredgewidth": 1.4,
                     "linestyle": "none"}
 
 

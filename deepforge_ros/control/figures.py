@@ -47,7 +47,8 @@ def plot_corrections(path: Path | str | None, report: dict[str, Any], spec: Part
             image = plots.draw_grain(ax, r.final_grain_um, spec)
             plots.node_axes(ax, xlabel=i == n_rows - 1, ylabel=j == 0)
             verdict = ("in spec" if r.spec_met
-                       else f"OUT OF SPEC ({r.violating_nodes} nodes)")
+                       else f"OUT OF SPEC ({r.violating_nodes} "
+                       f"node{'s' * (r.violating_nodes != 1)})")
             waits = "/".join(f"{w:g}" for w in r.waits_s)
             head = f"{COLUMN_TITLES.get(controller, controller)}\n" if i == 0 else ""
             ax.set_title(f"{head}waits {waits} s; max in A {r.max_grain_a_um:.1f} um, "

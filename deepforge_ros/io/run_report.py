@@ -288,7 +288,8 @@ def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None =
         last = i == n - 1
         ax_true, ax_pred, ax_diff, ax_wait = (fig.add_subplot(grid[i, j]) for j in (0, 1, 4, 7))
         met = spec.met(true)
-        verdict = "in spec" if met else f"OUT OF SPEC ({spec.violations(true)} nodes)"
+        n_over = spec.violations(true)
+        verdict = "in spec" if met else f"OUT OF SPEC ({n_over} node{'s' * (n_over != 1)})"
         for ax, data, title in (
                 (ax_true, true, f"true final grain size (FE plant)\nmax in A "
                                 f"{true[spec.mask].max():.1f} um: {verdict}"),
