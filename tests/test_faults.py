@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import os
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -31,8 +32,11 @@ def frame() -> np.ndarray:
 def sensor_graph(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[NodeGraph, Probe]]:
     """soft_sensor_node + mpc_node; the test process is the press and the camera."""
     root = tmp_path_factory.mktemp("faults")
+    # The nodes run on the wall clock, so the test press stamps on it too; its parts are 20 s
+    # of stamps apart (faster than the wall clock runs), hence the wider stamp limit ahead.
     graph = NodeGraph(root / "logs", dict(os.environ), "faults",
-                      {"soft_sensor": {"frame_grace_s": 0.3}, "mpc": {}})
+                      {"soft_sensor": {"frame_grace_s": 0.3, "max_stamp_ahead_s": 3600.0},
+                       "mpc": {}})
     graph.start(["soft_sensor", "mpc"])
     probe = Probe("faults")
     try:
@@ -47,13 +51,15 @@ def sensor_graph(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Nod
 
 
 _counter = iter(range(1, 10_000))
+_last_t = [0]
 
 
 def stroke_start(probe: Probe, image: np.ndarray | Image | None, age_s: float = 0.0,
                  encoding: str = "32FC1") -> tuple[str, int]:
     """A new workpiece up to STROKE_START 1, with ``image`` taken ``age_s`` before it."""
     n = next(_counter)
-    wp, t = f"faults-{n:06d}", (1000 + 100 * n) * S
+    t = _last_t[0] = max(time.time_ns() // S * S, _last_t[0] + 20 * S)
+    wp = f"faults-{n:06d}"
     probe.event(wp, 0, Phase.TRANSPORT_START, t, transport_time_s=10.0,
                 nominal_oven_temperature_c=1200.0)
     t += 10 * S

@@ -47,6 +47,14 @@
     publish_grain_size_image: true
     diagnostics_period_s: 1.0
     stale_after_s: 120.0
+    frame_timeout_s: 10.0     # wall s without a frame = WARN (a streaming camera sends 10-60/s)
+    max_stamp_ahead_s: 120.0  # frames/events stamped further from the node's clock (sim time
+    max_stamp_behind_s: 300.0 #   from /clock in simulation) are rejected
+    contour_above_oven_c: 30.0    # implausible contours (invalid, the MPC falls back):
+    contour_range_margin_c: 50.0  #   hotter than the oven set point + 30 K, beyond the model's
+    contour_max_step_c: 150.0     #   training range +- 50 K, a 150 K jump between neighbours,
+    contour_max_valley_c: 80.0    #   an 80 K valley, or a background (coldest 5 %) above
+    background_max_c: 150.0       #   150 C; the plant's Table 1 corners: 73 K, 27 K, +3 K, 25 C
 
 /**/mpc:
   ros__parameters:

@@ -6,6 +6,21 @@ STROKE_END k, WAIT_END k, and finally QUENCH (or CYCLE_ABORTED at any point). Th
 accepts exactly that order; a duplicated event (DDS redelivery, a replayed bag) is ignored and
 an out-of-order one is refused, each with a reason, so downstream logic never sees a history
 that cannot have happened.
+
+Memory is bounded, and a flood of announcements cannot push out the part being forged (a
+press forges one part at a time, so the cycle that progressed last is that part):
+
+- cycles that started forging (a STROKE_START seen) or ended: at most ``keep``; when over,
+  ended ones go first, then the least recently progressed ones, never the one that progressed
+  last;
+- announced cycles that never started (TRANSPORT_START only): at most ``max_idle``, in their
+  own pool, oldest first; a TRANSPORT_START flood only ever evicts announcements. When a part
+  ends, announcements made before its own TRANSPORT_START that never started are dropped as
+  abandoned (a sequential press would have forged them first);
+- events for workpieces that are not tracked allocate nothing.
+
+``anomalies`` counts what a real press does not produce (abandoned and evicted announcements,
+events for unknown workpieces), for the nodes' /diagnostics.
 """
 
 from __future__ import annotations
@@ -35,6 +50,16 @@ class Cycle:
     finished: bool = False
     aborted: bool = False
     seen: set[tuple[int, int]] = field(default_factory=set)
+    touched: int = 0  # the tracker's event counter when this cycle last progressed
+
+    @property
+    def started(self) -> bool:
+        """A stroke has started: the press is (or was) forging this part."""
+        return self.last != (0, Phase.TRANSPORT_START) or self.aborted
+
+    @property
+    def ended(self) -> bool:
+        return self.finished or self.aborted
 
     @property
     def waits_done_s(self) -> list[float]:
@@ -73,14 +98,61 @@ class EventRejectedError(ValueError):
 
 
 class CycleTracker:
-    """The cycles of one press, newest last (a few are kept for late messages)."""
+    """The cycles of one press, oldest first (a few ended ones are kept for late messages).
 
-    def __init__(self, keep: int = 8) -> None:
+    Args:
+        keep: cycles kept that started forging or ended (>= 2).
+        max_idle: announced, never-started cycles kept (>= 1).
+    """
+
+    def __init__(self, keep: int = 8, max_idle: int = 256) -> None:
+        if keep < 2 or max_idle < 1:
+            raise ValueError(f"keep must be >= 2 and max_idle >= 1, got {keep}, {max_idle}")
         self.cycles: dict[str, Cycle] = {}
         self.keep = keep
+        self.max_idle = max_idle
+        self.anomalies = {"announcements_evicted": 0, "announcements_abandoned": 0,
+                          "unknown_workpiece_events": 0, "cycles_evicted": 0}
+        self._clock = 0
 
     def get(self, workpiece_id: str) -> Cycle | None:
         return self.cycles.get(workpiece_id)
+
+    @property
+    def idle(self) -> list[Cycle]:
+        """Announced cycles that never started forging, oldest first."""
+        return [c for c in self.cycles.values() if not c.started]
+
+    def forging(self) -> Cycle | None:
+        """The cycle in progress that progressed last: the part on the press."""
+        live = [c for c in self.cycles.values() if c.started and not c.ended]
+        return max(live, key=lambda c: c.touched) if live else None
+
+    def _bound(self) -> None:
+        idle = self.idle
+        for cycle in idle[: max(0, len(idle) - self.max_idle)]:
+            del self.cycles[cycle.workpiece_id]
+            self.anomalies["announcements_evicted"] += 1
+        active = [c for c in self.cycles.values() if c.started]
+        excess = len(active) - self.keep
+        if excess <= 0:
+            return
+        newest = max(active, key=lambda c: c.touched)
+        # ended first, then the least recently progressed; never the part being forged
+        victims = sorted((c for c in active if c is not newest),
+                         key=lambda c: (not c.ended, c.touched))
+        for cycle in victims[:excess]:
+            del self.cycles[cycle.workpiece_id]
+            self.anomalies["cycles_evicted"] += 1
+
+    def _abandon_before(self, cycle: Cycle) -> None:
+        """``cycle`` ended: announcements made before it that never started are dead."""
+        for other in list(self.cycles.values()):
+            if other is cycle:
+                break
+            if not other.started:
+                del self.cycles[other.workpiece_id]
+                self.anomalies["announcements_abandoned"] += 1
 
     def on_event(self, event: Event) -> Cycle:
         """Apply one event; raises EventRejectedError (and changes nothing) if it cannot apply."""
@@ -104,10 +176,10 @@ class CycleTracker:
                           event.nominal_oven_temperature_c)
             cycle.seen.add(mark)
             self.cycles[event.workpiece_id] = cycle
-            while len(self.cycles) > self.keep:
-                del self.cycles[next(iter(self.cycles))]
+            self._bound()
             return cycle
         if cycle is None:
+            self.anomalies["unknown_workpiece_events"] += 1
             raise EventRejectedError(f"{event.workpiece_id}: {event.phase.name} "
                                 f"{event.stroke_index} before its TRANSPORT_START")
         if mark in cycle.seen:
@@ -119,6 +191,10 @@ class CycleTracker:
         if event.phase == Phase.CYCLE_ABORTED:
             cycle.aborted = True
             cycle.seen.add(mark)
+            self._clock += 1
+            cycle.touched = self._clock
+            self._abandon_before(cycle)
+            self._bound()
             return cycle
         expected = _successor(cycle.last)
         if expected != (event.stroke_index, event.phase):
@@ -136,4 +212,9 @@ class CycleTracker:
             cycle.finished = True
         cycle.last = (event.stroke_index, event.phase)
         cycle.seen.add(mark)
+        self._clock += 1
+        cycle.touched = self._clock
+        if cycle.ended:
+            self._abandon_before(cycle)
+        self._bound()
         return cycle

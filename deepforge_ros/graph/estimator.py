@@ -8,15 +8,25 @@ it has, or falls back). At WAIT_END k every input of y_k is known (contours s_(k
 the strokes' upsetting, wait and transport times), so the network predicts the six fields y_k.
 
 Frames and events travel on different topics, so an event may overtake its frame: a contour
-request waits until a frame at or after the event's stamp has arrived, or ``frame_grace_s``
-(wall time) has passed, and then uses the best frame it has.
+request waits until a frame at or just after the event's stamp (within ``max_frame_age_s``)
+has arrived, or ``frame_grace_s`` (wall time) has passed, and then uses the best frame it has.
+
+Hostile or broken inputs (``deepforge_ros.graph.guards``): a frame or event stamped
+implausibly far from the press clock (the node's clock when the caller passes it, else the
+newest press event's stamp) is rejected with the reason and never enters the frame buffer;
+frames already buffered that a newer reference shows to be implausible are dropped; the buffer
+is kept in stamp order, so no frame can make later ones look "older than the previous one".
+An extracted contour that no billet of this process can have (``contour_problem``,
+``background_problem``) becomes an invalid contour with the reason, so the controller falls
+back instead of planning on it.
 """
 
 from __future__ import annotations
 
+import bisect
 import time
-from collections import deque
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -25,6 +35,13 @@ import numpy.typing as npt
 from deepforge_ros import layout
 from deepforge_ros.graph.cycle import CycleTracker, EventRejectedError
 from deepforge_ros.graph.data import Contour, Event, Fields, Frame, Phase, Source
+from deepforge_ros.graph.guards import (
+    ContourLimits,
+    StampLimits,
+    background_problem,
+    contour_problem,
+    stamp_problem,
+)
 from deepforge_ros.ir import ContourExtractionError, ContourExtractionSettings, extract_contour
 from deepforge_ros.model.inference import decision_inputs
 
@@ -46,6 +63,18 @@ class EstimatorSettings:
     max_frame_age_s: float = 1.0  # sim time between the frame and the stroke-start event
     frame_grace_s: float = 0.5  # wall time a stroke start waits for its frame to arrive
     frame_buffer: int = 16  # frames kept (a streaming camera sends many per stroke)
+    stamps: StampLimits = field(default_factory=StampLimits)
+    plausibility: ContourLimits = field(default_factory=ContourLimits)
+
+
+def trained_contour_range(predictor: object) -> tuple[float, float] | None:
+    """(lowest, highest) contour value the predictor's model was trained on, from its
+    checkpoint's normalization (None when the predictor has none)."""
+    norm = getattr(predictor, "normalization", None)
+    lo, hi = getattr(norm, "contour_lo", None), getattr(norm, "contour_hi", None)
+    if lo is None or hi is None:
+        return None
+    return float(np.min(lo)), float(np.max(hi))
 
 
 @dataclass
@@ -63,36 +92,99 @@ class Estimator:
         self.extraction = extraction or ContourExtractionSettings()
         self.settings = settings or EstimatorSettings()
         self.tracker = CycleTracker()
-        self.frames: deque[Frame] = deque(maxlen=self.settings.frame_buffer)
+        self.frames: list[Frame] = []  # in stamp order, at most settings.frame_buffer
         self.contours: dict[str, dict[int, Contour]] = {}
         self.pending: list[_Request] = []
         self.warnings: list[str] = []  # what the node logs and reports (drained by it)
+        self.counts: Counter[str] = Counter()  # inputs refused, by reason
+        self.last_event_ns: int | None = None  # stamp of the newest accepted press event
+        self._trained = trained_contour_range(predictor)
+
+    @property
+    def plausibility(self) -> ContourLimits:
+        """The contour limits in force (the model's training range filled in)."""
+        limits = self.settings.plausibility
+        if limits.trained_range_c is None and self._trained is not None:
+            limits = replace(limits, trained_range_c=self._trained)
+        return limits
 
     # ------------------------------------------------------------------ inputs
-    def on_frame(self, frame: Frame, now: float | None = None) -> list[Contour]:
-        """Keep a frame (out-of-order frames are refused); resolve waiting requests."""
-        if self.frames and frame.stamp_ns < self.frames[-1].stamp_ns:
-            self.warnings.append(f"frame stamped {frame.stamp_ns} is older than the previous "
-                                 "one: dropped")
-            return []
-        self.frames.append(frame)
+    def _reference(self, clock_ns: int | None) -> tuple[int | None, str]:
+        if clock_ns:  # 0: a sim clock that has not ticked yet
+            return clock_ns, "this node's clock"
+        return self.last_event_ns, "the press's newest event"
+
+    def _purge(self, clock_ns: int | None) -> None:
+        """Drop buffered frames that the current reference shows to be implausible (a frame
+        that came before there was any reference)."""
+        reference, name = self._reference(clock_ns)
+        if reference is None:
+            return
+        keep = []
+        for frame in self.frames:
+            problem = stamp_problem(frame.stamp_ns, reference, self.settings.stamps, name)
+            if problem is None:
+                keep.append(frame)
+            else:
+                self.counts["frames_rejected_stamp"] += 1
+                self.warnings.append(f"buffered frame dropped: {problem}")
+        self.frames = keep
+
+    def on_frame(self, frame: Frame, now: float | None = None, clock_ns: int | None = None
+                 ) -> list[Contour]:
+        """Keep a frame in stamp order; resolve waiting requests.
+
+        Args:
+            frame: the decoded frame.
+            now: wall time (``time.monotonic``) for the grace periods; None = now.
+            clock_ns: the node's clock (the press clock: sim time in simulation) when the
+                frame arrived; None or 0 = unknown (the newest event's stamp is used).
+
+        Returns:
+            The contours that became computable.
+        """
+        reference, name = self._reference(clock_ns)
+        problem = stamp_problem(frame.stamp_ns, reference, self.settings.stamps, name)
+        if problem is not None:
+            self.counts["frames_rejected_stamp"] += 1
+            self.warnings.append(f"frame rejected: {problem}")
+            return self.poll(now)
+        self._purge(clock_ns)
+        stamps = [f.stamp_ns for f in self.frames]
+        self.frames.insert(bisect.bisect_right(stamps, frame.stamp_ns), frame)
+        del self.frames[: max(0, len(self.frames) - self.settings.frame_buffer)]
         return self.poll(now)
 
-    def on_event(self, event: Event, now: float | None = None
+    def on_event(self, event: Event, now: float | None = None, clock_ns: int | None = None
                  ) -> tuple[list[Contour], list[Fields]]:
-        """Apply a press event; returns what became computable."""
+        """Apply a press event; returns what became computable.
+
+        Args:
+            event: the press event.
+            now: wall time (``time.monotonic``) for the grace periods; None = now.
+            clock_ns: the node's clock when the event arrived; None or 0 = unknown (then the
+                event's stamp is not checked).
+        """
+        if clock_ns:
+            problem = stamp_problem(event.stamp_ns, clock_ns, self.settings.stamps,
+                                    "this node's clock")
+            if problem is not None:
+                self.counts["events_rejected_stamp"] += 1
+                self.warnings.append(f"event ignored: {event.workpiece_id} "
+                                     f"{event.phase.name} {event.stroke_index} {problem}")
+                return [], []
         try:
             cycle = self.tracker.on_event(event)
         except EventRejectedError as error:
             self.warnings.append(f"event ignored: {error}")
             return [], []
+        self.last_event_ns = event.stamp_ns
+        self._purge(clock_ns)
+        for workpiece in [w for w in self.contours if w not in self.tracker.cycles]:
+            del self.contours[workpiece]  # the tracker let it go (bounded memory)
         now = time.monotonic() if now is None else now
         fields: list[Fields] = []
-        if event.phase == Phase.TRANSPORT_START:
-            self.contours[event.workpiece_id] = {}
-            while len(self.contours) > self.tracker.keep:
-                del self.contours[next(iter(self.contours))]
-        elif event.phase == Phase.STROKE_START:
+        if event.phase == Phase.STROKE_START:
             self.pending.append(_Request(event, now + self.settings.frame_grace_s))
         elif event.phase == Phase.WAIT_END:
             predicted = self._predict(event, cycle.strategy_rows())
@@ -108,8 +200,11 @@ class Estimator:
             if self._superseded(request.event):
                 self.pending.remove(request)  # history (a restart): the press has moved on
                 continue
-            newest = self.frames[-1].stamp_ns if self.frames else None
-            arrived = newest is not None and newest >= request.event.stamp_ns
+            # the camera has delivered past the stroke start (a frame far after it is no
+            # evidence: it may be an outlier)
+            start = request.event.stamp_ns
+            window = start + int(max(self.settings.max_frame_age_s, 0.0) * NS)
+            arrived = any(start <= f.stamp_ns <= window for f in self.frames)
             if arrived or now >= request.deadline:
                 self.pending.remove(request)
                 done.append(self._contour(request.event))
@@ -131,7 +226,8 @@ class Estimator:
         usable = [f for f in self.frames if event.stamp_ns - max_age_ns <= f.stamp_ns
                   <= event.stamp_ns]
         if not usable:
-            newest = self.frames[-1] if self.frames else None
+            before = [f for f in self.frames if f.stamp_ns <= event.stamp_ns]
+            newest = before[-1] if before else (self.frames[-1] if self.frames else None)
             reason = ("no IR frame received" if newest is None else
                       f"newest frame is {(event.stamp_ns - newest.stamp_ns) / NS:.2f} s old "
                       f"(max {self.settings.max_frame_age_s} s)"
@@ -148,9 +244,18 @@ class Estimator:
                 contour = self._invalid(event, index, f"extraction failed: {error}", age,
                                         frame.stamp_ns)
             else:
-                contour = Contour(frame.stamp_ns, event.workpiece_id, index,
-                                  values.astype(np.float32), True,
-                                  quality.message if not quality.ok else "", age)
+                cycle = self.tracker.get(event.workpiece_id)
+                limits = self.plausibility
+                problem = background_problem(frame.temperature_c, limits) or contour_problem(
+                    values, limits, cycle.nominal_oven_temperature_c if cycle else None)
+                if problem is not None:
+                    self.counts["contours_implausible"] += 1
+                    contour = self._invalid(event, index, f"implausible contour: {problem}",
+                                            age, frame.stamp_ns)
+                else:
+                    contour = Contour(frame.stamp_ns, event.workpiece_id, index,
+                                      values.astype(np.float32), True,
+                                      quality.message if not quality.ok else "", age)
         self.contours.setdefault(event.workpiece_id, {})[index] = contour
         if not contour.valid:
             self.warnings.append(f"{event.workpiece_id} s{index}: {contour.detail}")

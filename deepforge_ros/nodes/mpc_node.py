@@ -26,6 +26,7 @@ from deepforge_ros.graph.decider import Decider
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.nodes import convert
 from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node, usage
+from deepforge_ros.nodes.event_sources import EventSourceMonitor
 from deepforge_ros.spec import DEFAULT_SPEC_FILE, load_spec
 
 PARAMS = (
@@ -65,6 +66,7 @@ class MPCNode(DeepForgeNode):
         self.decider = Decider(WaitTimeMPC(self.sensor, self._settings(self.values())),
                                self.sensor.model_id)
         self.counts = {"commands": 0, "fallbacks": 0, "events_ignored": 0}
+        self.sources = EventSourceMonitor(self, self.decider.tracker)  # flood, second press
         self.last: Command | None = None
         self.predicted_final: dict[str, float] = {}
         self.pub = self.publisher(topics.WAIT_TIME_CMD, WaitTimeCommand)
@@ -170,6 +172,10 @@ class MPCNode(DeepForgeNode):
             self.diagnose(WARN, "solve time not finite", self._values())
         else:
             self.diagnose(OK, "running", self._values())
+        source = self.sources.status()
+        if source is not None:
+            self.diagnose(source[0], source[1], {**self._values(), **self.sources.values()},
+                          "events")
 
 
 def main(args: list[str] | None = None) -> int:

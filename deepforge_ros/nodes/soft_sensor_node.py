@@ -9,10 +9,12 @@ The logic is ``deepforge_ros.graph.estimator.Estimator``; this file only adapts 
 from __future__ import annotations
 
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
 from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature
+from rclpy.clock import Clock, ClockType
 from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
@@ -20,6 +22,7 @@ from deepforge_ros.grain_map import GrainImageRenderer
 from deepforge_ros.graph import topics
 from deepforge_ros.graph.data import Contour, Fields, Frame
 from deepforge_ros.graph.estimator import Estimator, EstimatorSettings
+from deepforge_ros.graph.guards import ContourLimits, StampLimits
 from deepforge_ros.ir import ContourExtractionSettings
 from deepforge_ros.ir.image import ENCODINGS, ImageDecodeError, decode_temperature_image
 from deepforge_ros.model.inference import SoftSensor
@@ -34,6 +37,7 @@ from deepforge_ros.nodes.common import (
     run_node,
     usage,
 )
+from deepforge_ros.nodes.event_sources import EventSourceMonitor
 
 FRAME_TEMPERATURE_RANGE_C = (-60.0, 2000.0)  # beyond any thermal camera's calibrated span
 
@@ -60,7 +64,25 @@ PARAMS = (
     Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
     Param("stale_after_s", "no frame for this long (wall) = stale input on /diagnostics",
           0.1, 3600.0),
+    Param("frame_timeout_s", "no frame for this long (wall) = WARN on /diagnostics (a dead "
+          "camera shows before a part is lost)", 0.1, 3600.0),
+    Param("max_stamp_ahead_s", "frames and events stamped further ahead of the node's clock "
+          "(sim time in simulation) are rejected", 1.0, 1e6),
+    Param("max_stamp_behind_s", "frames and events stamped further behind the node's clock "
+          "are rejected", 1.0, 1e6),
+    Param("contour_above_oven_c", "a contour point hotter than the part's oven set point + "
+          "this is implausible (invalid contour)", 0.0, 1000.0),
+    Param("contour_range_margin_c", "a contour beyond the model's training range +- this is "
+          "implausible", 0.0, 1000.0),
+    Param("contour_max_step_c", "largest plausible difference between neighbouring contour "
+          "points", 1.0, 2000.0),
+    Param("contour_max_valley_c", "deepest plausible valley along the lateral surface or the "
+          "top face", 1.0, 2000.0),
+    Param("background_max_c", "the coldest 5 % of a frame reading hotter than this makes its "
+          "contour implausible (a wrong raw_offset)", 0.0, 2000.0),
 )
+
+RATE_WINDOW_S = 10.0  # frame rate on /diagnostics: frames received in the last 10 s (wall)
 
 
 class SoftSensorNode(DeepForgeNode):
@@ -81,15 +103,23 @@ class SoftSensorNode(DeepForgeNode):
                        "contours_invalid": 0, "fields": 0, "events_ignored": 0}
         self.last_inference_ms = float("nan")
         self.last_extraction_ms = float("nan")
-        self.last_frame_wall = time.monotonic()
+        self.started_wall = time.monotonic()
+        self.last_frame_wall: float | None = None
+        self.frame_walls: deque[float] = deque(maxlen=100_000)
         self.last_problem = ""
+        self.last_implausible = ""  # reason of the latest contour, if it was implausible
+        self.sources = EventSourceMonitor(self, self.estimator.tracker)
         self.contour_pub = self.publisher(topics.SURFACE_TEMPERATURE, SurfaceTemperature)
         self.fields_pub = self.publisher(topics.FIELDS, MicrostructureField)
         self.image_pub = self.publisher(topics.GRAIN_SIZE_IMAGE, Image)
         self.subscription(topics.IR_IMAGE, Image, self.on_image)
         self.subscription(topics.PRESS_EVENTS, PressEvent, self.on_event)
-        self.create_timer(0.05, self.on_poll)
-        self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
+        # Wall-clock timers: grace periods and a dead camera are wall time, and a node on sim
+        # time must report before /clock ticks (or while a lockstep press holds it).
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.05, self.on_poll, clock=steady)
+        self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics,
+                          clock=steady)
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
         # Warm-up: whatever loads lazily would otherwise delay the first cycle's decisions.
         warm = np.full((1, 3, layout.N_CONTOUR), 1100.0, dtype=np.float32)
@@ -110,15 +140,31 @@ class SoftSensorNode(DeepForgeNode):
 
     @staticmethod
     def _timing(v: dict[str, Any]) -> EstimatorSettings:
-        return EstimatorSettings(max_frame_age_s=float(v["max_frame_age_s"]),
-                                 frame_grace_s=float(v["frame_grace_s"]))
+        return EstimatorSettings(
+            max_frame_age_s=float(v["max_frame_age_s"]), frame_grace_s=float(v["frame_grace_s"]),
+            stamps=StampLimits(max_stamp_ahead_s=float(v["max_stamp_ahead_s"]),
+                               max_stamp_behind_s=float(v["max_stamp_behind_s"])),
+            plausibility=ContourLimits(
+                above_oven_c=float(v["contour_above_oven_c"]),
+                range_margin_c=float(v["contour_range_margin_c"]),
+                max_step_c=float(v["contour_max_step_c"]),
+                max_valley_c=float(v["contour_max_valley_c"]),
+                background_max_c=float(v["background_max_c"])))
 
     def check_config(self, values: dict[str, Any]) -> str | None:
         try:
             self._extraction(values)
         except ValueError as error:
             return f"contour extraction settings refused: {error}"
+        try:
+            self._timing(values)
+        except ValueError as error:
+            return f"input guard settings refused: {error}"
         return None
+
+    def _clock_ns(self) -> int | None:
+        """The node's clock (sim time from /clock when use_sim_time); None before it ticks."""
+        return self.get_clock().now().nanoseconds or None
 
     def _reconfigure(self) -> None:
         self.estimator.extraction = self._extraction(self.values())
@@ -128,6 +174,7 @@ class SoftSensorNode(DeepForgeNode):
     def on_image(self, msg: Image) -> None:
         self.counts["frames"] += 1
         self.last_frame_wall = time.monotonic()
+        self.frame_walls.append(self.last_frame_wall)
         try:
             image = decode_temperature_image(
                 msg.encoding, msg.height, msg.width, msg.step, bool(msg.is_bigendian), msg.data,
@@ -143,8 +190,8 @@ class SoftSensorNode(DeepForgeNode):
             self._problem(f"frame rejected: {error} (accepted encodings: "
                           f"{', '.join(ENCODINGS)})")
             return
-        self._publish(self.estimator.on_frame(Frame(convert.stamp_ns(msg.header.stamp), image)),
-                      [])
+        self._publish(self.estimator.on_frame(Frame(convert.stamp_ns(msg.header.stamp), image),
+                                              clock_ns=self._clock_ns()), [])
 
     def on_event(self, msg: PressEvent) -> None:
         try:
@@ -153,7 +200,7 @@ class SoftSensorNode(DeepForgeNode):
             self.counts["events_ignored"] += 1
             self._problem(f"event ignored: {error}")
             return
-        contours, fields = self.estimator.on_event(event)
+        contours, fields = self.estimator.on_event(event, clock_ns=self._clock_ns())
         self._publish(contours, fields)
 
     def on_poll(self) -> None:
@@ -163,6 +210,8 @@ class SoftSensorNode(DeepForgeNode):
         for contour in contours:
             self.counts["contours"] += 1
             self.counts["contours_invalid"] += not contour.valid
+            self.last_implausible = (contour.detail if contour.detail.startswith("implausible")
+                                     else "")
             self.contour_pub.publish(convert.contour_to_msg(contour))
         for item in fields:
             self.counts["fields"] += 1
@@ -180,18 +229,40 @@ class SoftSensorNode(DeepForgeNode):
         self.get_logger().warning(text)
         self.diagnose(WARN, text, self._values(), "input")
 
+    def _frame_rate_hz(self, now: float) -> float:
+        while self.frame_walls and self.frame_walls[0] < now - RATE_WINDOW_S:
+            self.frame_walls.popleft()
+        return len(self.frame_walls) / min(RATE_WINDOW_S, max(now - self.started_wall, 1e-3))
+
     def _values(self) -> dict[str, Any]:
+        now = time.monotonic()
+        age = "never" if self.last_frame_wall is None else f"{now - self.last_frame_wall:.1f}"
         return {"model_id": self.sensor.model_id,
-                "inference_time_ms": f"{self.last_inference_ms:.3f}", **self.counts}
+                "inference_time_ms": f"{self.last_inference_ms:.3f}", **self.counts,
+                "frame_rate_hz": f"{self._frame_rate_hz(now):.2f}", "last_frame_age_s": age,
+                **self.estimator.counts, **self.sources.values()}
 
     def on_diagnostics(self) -> None:
-        silent = time.monotonic() - self.last_frame_wall
+        now = time.monotonic()
+        silent = now - (self.last_frame_wall or self.started_wall)
+        never = "no IR frame received since start" if self.last_frame_wall is None else ""
         if silent > float(self.param("stale_after_s")):
-            self.diagnose(STALE, f"no IR frame for {silent:.1f} s", self._values())
-        elif self.counts["frames"] and self.counts["frames_rejected"] == self.counts["frames"]:
+            self.diagnose(STALE, f"{never or 'no IR frame'} for {silent:.1f} s", self._values())
+        elif silent > float(self.param("frame_timeout_s")):
+            self.diagnose(WARN, f"{never or 'no IR frame'} for {silent:.1f} s (frame_timeout_s "
+                          f"{self.param('frame_timeout_s'):g}): camera dead, not streaming or on "
+                          "another topic?", self._values())
+        elif self.counts["frames"] and (self.counts["frames_rejected"]
+                                        + self.estimator.counts["frames_rejected_stamp"]
+                                        >= self.counts["frames"]):
             self.diagnose(ERROR, f"every frame rejected: {self.last_problem}", self._values())
+        elif self.last_implausible:
+            self.diagnose(WARN, f"last contour refused, {self.last_implausible}", self._values())
         else:
             self.diagnose(OK, "running", self._values())
+        source = self.sources.status(now)
+        if source is not None:
+            self.diagnose(source[0], source[1], self._values(), "events")
 
 
 def main(args: list[str] | None = None) -> int:
