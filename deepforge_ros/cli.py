@@ -15,6 +15,8 @@ from collections.abc import Sequence
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("simulate", "run one cycle on the FE plant and judge it against the spec"),
     "dataset": ("dataset", "generate (or resume) a training set of plant cycles"),
+    "import": ("import_fe", "a training set from FE results (VTU time series of each cycle)"),
+    "export-vtu": ("export_vtu", "plant cycles as VTU time series (the layout `import` reads)"),
     "train": ("train", "train the DeepForge soft sensor on a dataset"),
     "evaluate": ("evaluate", "accuracy of a soft-sensor checkpoint on a dataset split"),
     "closed-loop": ("closed_loop", "plant + IR camera + soft sensor + controller, judged on "

@@ -52,7 +52,8 @@ def write(path: Path | str, arrays: dict[str, Any], metadata: dict[str, Any]) ->
     data = canonical(arrays)
     meta = {**metadata, **contract_metadata(), "content_sha256": content_checksum(data)}
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **data, **{_METADATA_KEY: np.array(json.dumps(meta, default=str))})
+    entries: dict[str, Any] = {**data, _METADATA_KEY: np.array(json.dumps(meta, default=str))}
+    np.savez_compressed(tmp, **entries)
     os.replace(tmp, path)
     return meta
 
