@@ -130,10 +130,11 @@ def run_chunk(items: list[tuple[int, Strategy]], settings: PlantSettings,
     return {"rows": rows, "failed": failed}
 
 
-def _chunks(strategies: list[Strategy]) -> Iterator[tuple[int, list[tuple[int, Strategy]]]]:
-    for chunk in range(math.ceil(len(strategies) / CHUNK_SIZE)):
-        start = chunk * CHUNK_SIZE
-        yield chunk, list(enumerate(strategies[start:start + CHUNK_SIZE], start=start))
+def _chunks(strategies: list[Strategy], size: int
+            ) -> Iterator[tuple[int, list[tuple[int, Strategy]]]]:
+    for chunk in range(math.ceil(len(strategies) / size)):
+        start = chunk * size
+        yield chunk, list(enumerate(strategies[start:start + size], start=start))
 
 
 def _write_npz(path: Path, **arrays: Any) -> None:
@@ -159,6 +160,7 @@ def generate(
     keep_parts: bool = False,
     scheduler: str | None = None,
     client: Any = None,
+    chunk_size: int = CHUNK_SIZE,
 ) -> dict[str, Any]:
     """Make (or resume) a dataset; return its metadata with run statistics.
 
@@ -173,9 +175,11 @@ def generate(
         scheduler: a running Dask scheduler (``tcp://HOST:8786``) instead of a local cluster.
         client: an existing ``dask.distributed.Client`` to use (then ``workers`` and
             ``scheduler`` are ignored).
+        chunk_size: cycles per task and chunk file (the data do not depend on it; a resumed
+            run must use the one its parts were made with).
 
     Raises:
-        ValueError: ``<output>.parts/`` holds parts of another dataset.
+        ValueError: ``<output>.parts/`` holds parts of another dataset or another chunk size.
         deepforge_ros.parallel.ClusterError: the cluster cannot be started or reached.
     """
     from deepforge_ros.parallel import Task, cluster, run_tasks
@@ -192,13 +196,17 @@ def generate(
             raise ValueError(
                 f"{parts} holds parts of another dataset (fingerprint "
                 f"{manifest.get('fingerprint')} != {fingerprint}); remove it or change --output")
+        if manifest.get("chunk_size", CHUNK_SIZE) != chunk_size:
+            raise ValueError(f"{parts} holds chunks of {manifest.get('chunk_size', CHUNK_SIZE)}"
+                             f" cycles, not {chunk_size}; resume with the same chunk size")
     else:
-        manifest_path.write_text(json.dumps({"fingerprint": fingerprint,
+        manifest_path.write_text(json.dumps({"fingerprint": fingerprint, "chunk_size": chunk_size,
                                              **spec.metadata()}, indent=1, default=str))
     strategies = sample_strategies(n_cycles, seed)
     todo = [Task(f"dataset-{fingerprint}-chunk-{chunk:05d}", run_chunk,
                  (items, spec.settings, spec.material), weight=len(items))
-            for chunk, items in _chunks(strategies) if not chunk_path(parts, chunk).exists()]
+            for chunk, items in _chunks(strategies, chunk_size)
+            if not chunk_path(parts, chunk).exists()]
     done_cycles = n_cycles - sum(t.weight for t in todo)
     clock = time.perf_counter()
 

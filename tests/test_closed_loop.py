@@ -12,7 +12,7 @@ from deepforge_ros.model.inference import SoftSensor
 
 @pytest.fixture(scope="module")
 def loop() -> ClosedLoop:
-    return ClosedLoop(SoftSensor.load(), MPCSettings(), oracle_workers=1)
+    return ClosedLoop(SoftSensor.load(), MPCSettings())
 
 
 def test_paper_case_violated_open_loop_and_restored_by_the_mpc(loop: ClosedLoop) -> None:

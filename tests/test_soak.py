@@ -29,6 +29,7 @@ def test_short_soak_loses_nothing(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # 200 cycles at x20 real time: 730 s recorded
 def test_200_cycle_soak(tmp_path: Path) -> None:
     result = soak(tmp_path, cycles=200, rtf=20.0, env=dict(os.environ), namespace="soak_long")
     check(result, 200, memory=True)

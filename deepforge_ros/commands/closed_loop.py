@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from deepforge_ros.parallel import add_cluster_arguments
 from deepforge_ros.spec import DEFAULT_SPEC_FILE
 
 
@@ -27,8 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--optimizer", choices=("grid", "dual_annealing"), default="grid")
     parser.add_argument("--checkpoint", help="soft-sensor checkpoint (default: shipped model)")
     parser.add_argument("--spec", default=str(DEFAULT_SPEC_FILE), help="part specification")
-    parser.add_argument("--oracle-workers", type=int, default=2,
-                        help="parallel processes of the oracle's search")
+    add_cluster_arguments(parser, default_workers=2)
+    parser.add_argument("--oracle-workers", dest="workers", type=int,
+                        help=argparse.SUPPRESS)  # the former name of --workers
     parser.add_argument("--output", help="write the full report as JSON to this file")
     parser.add_argument("--plot", metavar="PNG", help="planned / disturbed / corrected rows")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -43,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
         save_report,
     )
     from deepforge_ros.control.mpc import MPCSettings
+    from deepforge_ros.parallel import ClusterError, cluster
     from deepforge_ros.spec import SpecError, load_spec
 
     try:
@@ -55,14 +58,19 @@ def run(args: argparse.Namespace) -> int:
         from deepforge_ros.model.inference import SoftSensor
 
         predictor = SoftSensor.load(args.checkpoint)
-    loop = ClosedLoop(predictor, MPCSettings(spec=spec, optimizer=args.optimizer),
-                      oracle_workers=args.oracle_workers)
+    loop = ClosedLoop(predictor, MPCSettings(spec=spec, optimizer=args.optimizer))
     if args.suite:
         scenarios = SUITES[args.suite]()
     else:
         forced = None if args.forced_first_wait < 0 else args.forced_first_wait
         scenarios = [Scenario("custom", args.oven, args.transport, forced, args.ir_noise)]
-    report = run_suite(loop, scenarios, list(args.controllers))
+    try:
+        with cluster(args.workers, args.scheduler) as client:
+            report = run_suite(loop, scenarios, list(args.controllers), client=client,
+                               progress=not args.json)
+    except ClusterError as error:
+        print(f"deepforge closed-loop: {error}", file=sys.stderr)
+        return 2
     if args.output:
         save_report(report, args.output)
     if args.plot:

@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
+
+from deepforge_ros.parallel import add_cluster_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cycles", type=int, required=True, help="number of cycles")
     parser.add_argument("--seed", type=int, required=True, help="seed of the Latin hypercube")
     parser.add_argument("--output", required=True, help="output .npz file")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="parallel processes (default: one per CPU)")
+    add_cluster_arguments(parser, default_workers=os.cpu_count() or 1)
     parser.add_argument("--keep-parts", action="store_true",
                         help="keep the per-chunk files after merging")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -20,15 +22,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from deepforge_ros.parallel import ClusterError
     from sim_plant.dataset import generate
 
-    meta = generate(args.output, args.cycles, args.seed, workers=args.workers,
-                    progress=not args.no_progress, keep_parts=args.keep_parts)
+    if args.cycles < 1:
+        print(f"deepforge dataset: --cycles must be >= 1, got {args.cycles}", file=sys.stderr)
+        return 2
+    try:
+        meta = generate(args.output, args.cycles, args.seed, workers=args.workers,
+                        progress=not args.no_progress, keep_parts=args.keep_parts,
+                        scheduler=args.scheduler)
+    except (ClusterError, ValueError) as error:  # unreachable cluster, parts of another dataset
+        print(f"deepforge dataset: {error}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(meta, indent=2, default=str))
     else:
         print(f"{args.output}: {meta['n_valid']} of {args.cycles} cycles "
               f"({len(meta['failed_cycles'])} failed), seed {args.seed}, "
               f"{meta['seconds_per_cycle_median']:.2f} s per cycle (median), "
-              f"{meta['wall_time_s']:.0f} s wall with {args.workers} worker(s)")
+              f"{meta['wall_time_s']:.0f} s wall on "
+              f"{args.scheduler or f'{args.workers} local worker(s)'}")
     return 0

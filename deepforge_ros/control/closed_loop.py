@@ -9,9 +9,15 @@ Controllers:
 - ``mpc``: ``WaitTimeMPC`` on the soft sensor (shrinking horizon, applies the first wait).
 - ``open-loop``: the nominal recipe (10 s waits), blind to disturbances.
 - ``oracle``: the exhaustive grid search with the FE plant itself as the model, from the true
-  state at its first free decision (branching copies of the plant state, first-level branches
-  in parallel processes). With a perfect model the open-loop optimum from that state is the
+  state at its first free decision (branching copies of the plant state; each first-level
+  branch is one task). With a perfect model the open-loop optimum from that state is the
   closed-loop optimum, so one search per workpiece suffices.
+
+Suites and the oracle run on Dask distributed when given a client (``deepforge_ros.parallel``):
+a scenario under one controller is one task, an oracle run is a root task (the true state at
+the decision), one task per first-level branch and a final task that applies the best plan.
+Every task is deterministic, so a suite's results are bit-identical whatever the number of
+workers. Without a client everything runs in this process, one after the other.
 
 A disturbance scenario may force the first wait (a late transport of the part to the press or a
 stalled handling robot: the press waits whatever the controller says), cool the oven, lengthen
@@ -20,11 +26,13 @@ the transport and add IR noise.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import math
-import multiprocessing as mp
+import pickle
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -145,19 +153,37 @@ def measure_contour(camera: Any, plant: Any, state: Any,
 
 
 class ClosedLoop:
-    """Runs scenarios with one plant, one soft sensor and one controller setting."""
+    """Runs scenarios with one plant, one soft sensor and one controller setting.
+
+    Args:
+        predictor: the soft sensor of the ``mpc`` controller (None: no ``mpc`` runs).
+        mpc_settings: the controller's settings (its spec and wait grid also rule the oracle).
+        plant: the FE plant (default: ``Plant()``).
+        client: a ``dask.distributed.Client``: the oracle's first-level branches run on its
+            cluster (default: in this process).
+    """
 
     def __init__(self, predictor: Predictor | None, mpc_settings: MPCSettings,
-                 plant: Any = None, oracle_workers: int = 2) -> None:
+                 plant: Any = None, client: Any = None) -> None:
         from sim_plant.process import Plant
 
         self.plant = plant or Plant()
+        self.predictor = predictor
         self.settings = mpc_settings
         self.spec: PartSpec = mpc_settings.spec
         self.mpc = WaitTimeMPC(predictor, mpc_settings) if predictor is not None else None
-        self.oracle_workers = oracle_workers
+        self.client = client
 
-    def run(self, scenario: Scenario, controller: str) -> ScenarioResult:
+    def run(self, scenario: Scenario, controller: str,
+            oracle_waits: list[float] | None = None) -> ScenarioResult:
+        """One workpiece under one controller, judged on the plant.
+
+        Args:
+            scenario: the disturbed workpiece.
+            controller: one of ``CONTROLLERS``.
+            oracle_waits: for ``oracle``, its plan from the first free decision when it was
+                searched already (``oracle_choose``); default: searched here.
+        """
         if controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
         clock = time.perf_counter()
@@ -183,7 +209,8 @@ class ClosedLoop:
                 planned = [NOMINAL_WAIT_S] * (layout.N_STROKES - k + 1)
             else:
                 if oracle_plan is None and not forced:
-                    oracle_plan = self.oracle_plan(state, scenario, waits)
+                    oracle_plan = (oracle_waits if oracle_waits is not None
+                                   else self.oracle_plan(state, scenario, waits))
                 remaining = layout.N_STROKES - k + 1
                 planned = (oracle_plan[-remaining:] if oracle_plan is not None
                            else [NOMINAL_WAIT_S] * remaining)
@@ -212,31 +239,53 @@ class ClosedLoop:
     def oracle_plan(self, state: Any, scenario: Scenario, waits_done: list[float]) -> list[float]:
         """Exhaustive grid search of the remaining waits on the FE plant from ``state``
         (before stroke len(waits_done) + 1); cost: true violations + k_w * normalized waits."""
-        global _oracle_plant  # forked workers inherit the plant (meshes, solvers)
-        _oracle_plant = self.plant
         k = len(waits_done) + 1
-        grid = self.settings.grid
         stroked = state.copy()
         self.plant.stroke(stroked, scenario.upsetting_times_s[k - 1])  # shared by all branches
-        jobs = [(stroked.copy(), scenario.upsetting_times_s, k, float(w), grid) for w in grid]
-        if self.oracle_workers > 1:
-            with mp.get_context("fork").Pool(self.oracle_workers) as pool:
-                results = pool.map(_oracle_branch, jobs)
+        grid = [float(w) for w in self.settings.grid]
+        if self.client is None:
+            results = [expand_branch(self.plant, stroked.copy(), scenario.upsetting_times_s, k,
+                                     w, grid) for w in grid]
         else:
-            results = [_oracle_branch(job) for job in jobs]
-        candidates = [c for branch in results for c in branch]
+            from deepforge_ros.parallel import Task, run_tasks
+
+            settings, material = self.plant.settings, self.plant.material
+            tag = _token((scenario, k, grid, settings, material, _token(stroked)))
+            tasks = [Task(f"oracle-branch-{tag}-{i:02d}", _oracle_branch_task,
+                          (settings, material, stroked, scenario.upsetting_times_s, k, w, grid))
+                     for i, w in enumerate(grid)]
+            by_key: dict[str, Any] = {}
+            run_tasks(self.client, tasks, lambda t, r: by_key.__setitem__(t.key, r))
+            results = [by_key[t.key] for t in tasks]  # grid order, whatever finished first
+        return self.oracle_choose(results)
+
+    def oracle_root(self, scenario: Scenario) -> tuple[Any, int]:
+        """The true state at the oracle's first free decision k, after stroke k (what all its
+        branches share), and k: the same plant steps ``run`` takes up to that decision."""
+        plant = self.plant
+        state = plant.start(scenario.oven_temperature_c, scenario.transport_time_s)
+        k = 1
+        if scenario.forced_first_wait_s is not None:
+            plant.stroke(state, scenario.upsetting_times_s[0])
+            plant.wait(state, float(scenario.forced_first_wait_s))
+            k = 2
+        plant.stroke(state, scenario.upsetting_times_s[k - 1])
+        return state, k
+
+    def oracle_choose(self, branches: list[list[tuple[tuple[float, ...], Any]]]) -> list[float]:
+        """The best plan of all branches' (waits, final grain) candidates (ties: the shorter
+        waits, so the choice is independent of the order the branches finished in)."""
+        candidates = [c for branch in branches for c in branch]
         best = min(candidates, key=lambda c: (
             round(self.spec.violations(c[1]) + float(self.spec.wait_cost(c[0])), 12), c[0]))
         return list(best[0])
 
 
-_oracle_plant: Any = None
-
-
-def _oracle_branch(job: tuple[Any, ...]) -> list[tuple[tuple[float, ...], Any]]:
-    """All continuations of one first free wait (after its stroke): (waits, final grain)."""
-    state, upsetting, k, first_wait, grid = job
-    plant = _oracle_plant
+def expand_branch(plant: Any, state: Any, upsetting: tuple[float, ...], k: int,
+                  first_wait: float, grid: list[float]
+                  ) -> list[tuple[tuple[float, ...], Any]]:
+    """All continuations of one first free wait (``state`` after stroke k): (waits, final
+    grain) of each."""
     plant.wait(state, first_wait)
     out: list[tuple[tuple[float, ...], Any]] = []
 
@@ -254,16 +303,107 @@ def _oracle_branch(job: tuple[Any, ...]) -> list[tuple[tuple[float, ...], Any]]:
     return out
 
 
+def _token(obj: Any) -> str:
+    """A content hash, for task keys (equal inputs, equal key: results are reused)."""
+    return hashlib.sha256(pickle.dumps(obj)).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ tasks (run on the workers)
+@dataclass(frozen=True)
+class LoopRecipe:
+    """What a worker needs to rebuild a ``ClosedLoop`` (a soft sensor is not picklable: it is
+    loaded again from its checkpoint file, which every worker must be able to read)."""
+
+    checkpoint: str | None
+    num_threads: int | None
+    predictor: Any
+    mpc_settings: MPCSettings
+    plant_settings: Any
+    material: Any
+
+    @classmethod
+    def of(cls, loop: ClosedLoop) -> LoopRecipe:
+        predictor = loop.predictor
+        checkpoint = getattr(getattr(predictor, "checkpoint", None), "path", None)
+        if checkpoint is not None:  # a SoftSensor: rebuilt from its file
+            return cls(str(checkpoint), getattr(predictor, "num_threads", 1), None,
+                       loop.settings, loop.plant.settings, loop.plant.material)
+        return cls(None, None, predictor, loop.settings, loop.plant.settings,
+                   loop.plant.material)
+
+    def build(self) -> ClosedLoop:
+        from sim_plant.process import Plant
+
+        predictor = self.predictor
+        if self.checkpoint is not None:
+            from deepforge_ros.model.inference import SoftSensor
+
+            predictor = SoftSensor.load(self.checkpoint, num_threads=self.num_threads)
+        return ClosedLoop(predictor, self.mpc_settings, Plant(self.plant_settings, self.material))
+
+
+def _worker_loop(token: str, recipe: LoopRecipe) -> ClosedLoop:
+    from deepforge_ros.parallel import worker_cached
+
+    return worker_cached(("closed-loop", token), recipe.build)
+
+
+def _scenario_task(token: str, recipe: LoopRecipe, scenario: Scenario,
+                   controller: str) -> ScenarioResult:
+    return _worker_loop(token, recipe).run(scenario, controller)
+
+
+def _oracle_root_task(token: str, recipe: LoopRecipe, scenario: Scenario) -> tuple[Any, int]:
+    return _worker_loop(token, recipe).oracle_root(scenario)
+
+
+def _oracle_root_branch_task(token: str, recipe: LoopRecipe, root: tuple[Any, int],
+                             scenario: Scenario, first_wait: float
+                             ) -> list[tuple[tuple[float, ...], Any]]:
+    loop = _worker_loop(token, recipe)
+    state, k = root
+    grid = [float(w) for w in loop.settings.grid]
+    return expand_branch(loop.plant, state.copy(), scenario.upsetting_times_s, k, first_wait,
+                         grid)
+
+
+def _oracle_finish_task(token: str, recipe: LoopRecipe, scenario: Scenario,
+                        branches: list[list[tuple[tuple[float, ...], Any]]]) -> ScenarioResult:
+    loop = _worker_loop(token, recipe)
+    return loop.run(scenario, "oracle", oracle_waits=loop.oracle_choose(branches))
+
+
+def _oracle_branch_task(settings: Any, material: Any, state: Any, upsetting: tuple[float, ...],
+                        k: int, first_wait: float, grid: list[float]
+                        ) -> list[tuple[tuple[float, ...], Any]]:
+    from deepforge_ros.parallel import worker_cached
+    from sim_plant.process import Plant
+
+    plant = worker_cached(("oracle-plant", settings, material), lambda: Plant(settings, material))
+    return expand_branch(plant, state.copy(), upsetting, k, first_wait, grid)
+
+
 def _mae(measured: npt.NDArray[np.float64] | None, true: npt.NDArray[np.float64]) -> float:
     return math.nan if measured is None else float(np.mean(np.abs(measured - true)))
 
 
-def run_suite(loop: ClosedLoop, scenarios: list[Scenario], controllers: list[str]
-              ) -> dict[str, Any]:
-    """Every scenario under every controller, with the suite's aggregate figures."""
-    results: dict[str, list[ScenarioResult]] = {c: [] for c in controllers}
-    for scenario, controller in itertools.product(scenarios, controllers):
-        results[controller].append(loop.run(scenario, controller))
+def run_suite(loop: ClosedLoop, scenarios: list[Scenario], controllers: list[str],
+              client: Any = None, progress: bool = False) -> dict[str, Any]:
+    """Every scenario under every controller, with the suite's aggregate figures.
+
+    Args:
+        loop: the plant, soft sensor and controller settings.
+        scenarios, controllers: what to run.
+        client: a ``dask.distributed.Client``: every run (and every oracle branch) is a task on
+            its cluster; default: one after the other in this process.
+        progress: a progress bar over the finished runs (with a client).
+    """
+    if client is None:
+        results: dict[str, list[ScenarioResult]] = {c: [] for c in controllers}
+        for scenario, controller in itertools.product(scenarios, controllers):
+            results[controller].append(loop.run(scenario, controller))
+    else:
+        results = _run_distributed(loop, scenarios, controllers, client, progress)
     report: dict[str, Any] = {"scenarios": len(scenarios), "controllers": {}}
     for controller, rows in results.items():
         report["controllers"][controller] = {
@@ -286,6 +426,40 @@ def run_suite(loop: ClosedLoop, scenarios: list[Scenario], controllers: list[str
             report["mpc_vs_oracle_mean_total_wait"] = float(mpc_wait / oracle_wait)
     report["_results"] = results
     return report
+
+
+def _run_distributed(loop: ClosedLoop, scenarios: list[Scenario], controllers: list[str],
+                     client: Any, progress: bool) -> dict[str, list[ScenarioResult]]:
+    """The suite as a graph of deterministic tasks; results in suite order."""
+    from deepforge_ros.parallel import DEFAULT_RETRIES, Task, run_tasks
+
+    recipe = LoopRecipe.of(loop)
+    token = _token(recipe)
+    grid = [float(w) for w in loop.settings.grid]
+    final: list[Task] = []
+    held: list[Any] = []  # intermediate futures: kept so that a lost result is recomputed
+
+    def submit(key: str, function: Callable[..., Any], *args: Any) -> Any:
+        return client.submit(function, *args, key=key, pure=False, retries=DEFAULT_RETRIES)
+
+    for (i, scenario), controller in itertools.product(enumerate(scenarios), controllers):
+        key = f"closed-loop-{token}-{i:04d}-{controller}"
+        if controller != "oracle":
+            final.append(Task(key, _scenario_task, (token, recipe, scenario, controller)))
+            continue
+        root = submit(f"{key}-root", _oracle_root_task, token, recipe, scenario)
+        branches = [submit(f"{key}-branch-{j:02d}", _oracle_root_branch_task, token, recipe,
+                           root, scenario, w) for j, w in enumerate(grid)]
+        held += [root, *branches]
+        final.append(Task(key, _oracle_finish_task, (token, recipe, scenario, branches)))
+    done: dict[str, ScenarioResult] = {}
+    run_tasks(client, final, lambda t, r: done.__setitem__(t.key, r), progress=progress,
+            desc="closed-loop", unit="run")
+    del held
+    results: dict[str, list[ScenarioResult]] = {c: [] for c in controllers}
+    for task in final:
+        results[done[task.key].controller].append(done[task.key])
+    return results
 
 
 def save_report(report: dict[str, Any], path: Path | str) -> None:
