@@ -161,7 +161,8 @@ class GrainImageRenderer:
     @property
     def shape(self) -> tuple[int, int, int]:
         """(height, width, 3) of the images."""
-        return self.template.shape  # type: ignore[return-value]
+        height, width, channels = self.template.shape
+        return height, width, channels
 
     def _bar_y(self, value_um: float) -> int:
         fraction = (value_um - self.low) / (self.high - self.low)

@@ -21,6 +21,7 @@ import matplotlib.pyplot as plt  # noqa: F401  (re-exported: the loss-curve plot
 import numpy as np
 import numpy.typing as npt
 from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
 from matplotlib.colorbar import Colorbar
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
@@ -40,8 +41,8 @@ NODE_XLABEL = "radial node: 0 = axis, 10 = surface"
 NODE_YLABEL = "axial node: 0 = lower die, 20 = upper"
 X_TICKS = tuple(range(0, layout.N_COLS, 2))
 Y_TICKS = tuple(range(0, layout.N_ROWS, 4))
-VIOLATION_MARKER = {"marker": "x", "color": "black", "markersize": 6.0, "markeredgewidth": 1.4,
-                    "linestyle": "none"}
+VIOLATION_MARKER: dict[str, Any] = {"marker": "x", "color": "black", "markersize": 6.0,
+                                    "markeredgewidth": 1.4, "linestyle": "none"}
 
 
 def node_axes(ax: Axes, xlabel: bool = True, ylabel: bool = True, fontsize: float = 7) -> None:
@@ -91,7 +92,7 @@ def draw_grain(ax: Axes, grain_um: npt.NDArray[np.floating], spec: PartSpec,
     return image
 
 
-def grain_colorbar(fig: Figure, image: AxesImage, spec: PartSpec, ax: Any = None,
+def grain_colorbar(fig: Figure, image: ScalarMappable, spec: PartSpec, ax: Any = None,
                    cax: Axes | None = None, **kwargs: Any) -> Colorbar:
     """Colour bar of the shared grain scale: um, ticks every 10 um, the limit drawn and named."""
     limit = spec.grain_size_limit_um

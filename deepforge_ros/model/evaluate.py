@@ -220,7 +220,7 @@ def plot_cases(path: Path | str | None, pred: torch.Tensor, true: torch.Tensor,
                                 fontweight="bold")
     fig.legend(handles=legend_handles(spec), loc="lower center", ncols=2, fontsize=9)
     # Fixed spacing: tight_layout over 72 axes (fields + colour bars) costs seconds.
-    fig.subplots_adjust(left=0.035, right=0.985, bottom=0.45 / n_rows, top=1 - 0.35 / n_rows,
+    fig.subplots_adjust(left=0.035, right=0.97, bottom=0.45 / n_rows, top=1 - 0.35 / n_rows,
                         wspace=0.45, hspace=0.55)
     if path is not None:
         fig.savefig(path, dpi=90)
