@@ -404,7 +404,7 @@ def test_a_damaged_summary_falls_back_to_scanning(tmp_path: Path) -> None:
     damaged.write_bytes(data)
     with BagReader(damaged) as reader:
         assert not reader.summary.finalized and not reader.summary.truncated
-        assert any("unreadable summary" in note for note in reader.summary.notes)
+        assert any("unreadable summary" in problem for problem in reader.summary.problems)
         assert reader.summary.message_count == sum(len(v) for v in written.values())
         got: dict[str, list[bytes]] = {}
         for message in reader.messages():

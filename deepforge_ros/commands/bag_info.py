@@ -1,16 +1,29 @@
 """`deepforge bag-info BAG`: what a bag holds, like ``ros2 bag info`` (files, size, storage,
 duration, start and end, message counts, and per topic its type, count and offered QoS), plus
-whether the recorder finalized it. BAG is a bag directory or an ``.mcap`` file."""
+whether the recorder finalized it. BAG is a bag directory or an ``.mcap`` file.
+
+``--verify`` reads every chunk and message: chunk CRCs, message indexes, declared sizes, the
+data-section and summary CRCs and the counts against the statistics and ``metadata.yaml``.
+Exit status: 0 for a readable bag (also one cut off by a kill or marked incomplete by its
+writer, which the Status line says), 1 for a bag that cannot be read or has corruption (each
+problem one line, with what was skipped)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from datetime import UTC, datetime
 from typing import Any
 
-from deepforge_ros.io.bag import BagError, BagSummary, qos_spec_from_profiles, read_summary
+from deepforge_ros.io.bag import (
+    BagError,
+    BagReader,
+    BagSummary,
+    VerifyReport,
+    qos_spec_from_profiles,
+)
 
 LABEL_WIDTH = 19  # "Topic information: " as ros2 bag info aligns it
 
@@ -19,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", help="bag directory (with metadata.yaml or .mcap files) or an "
                         ".mcap file")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--verify", action="store_true",
+                        help="read every chunk and check its CRC, the message indexes, the "
+                        "data and summary CRCs and the counts")
 
 
 def format_size(size_bytes: int) -> str:
@@ -59,6 +75,10 @@ def format_info(summary: BagSummary) -> str:
     status = "finalized" if summary.finalized else (
         "cut off: read up to the last complete chunk" if summary.truncated
         else "not finalized: read by scanning its chunks")
+    if summary.incomplete:
+        status = f"incomplete ({status}): {summary.incomplete}"
+    if summary.problems:
+        status = f"CORRUPT ({status})"
     lines = [
         row("Files", "\n".join((" " * LABEL_WIDTH if i else "") + f.name
                                for i, f in enumerate(summary.files))),
@@ -84,17 +104,39 @@ def format_info(summary: BagSummary) -> str:
         lines.append(row("Topic information", "none"))
     lines.append(row("Status", status))
     lines += [row("Note", note) for note in summary.notes]
+    lines += [row("Problem", problem) for problem in summary.problems]
     return "\n".join(lines)
+
+
+def format_verify(report: VerifyReport) -> str:
+    """The ``--verify`` lines."""
+    head = (f"{report.chunks} chunks, {report.messages} messages read; CRCs checked: "
+            f"{report.chunk_crcs_checked} chunk, {report.data_crcs_checked} data section, "
+            f"{report.summary_crcs_checked} summary")
+    if report.ok:
+        return f"{'Verify:':<{LABEL_WIDTH}}ok: {head}"
+    return "\n".join([f"{'Verify:':<{LABEL_WIDTH}}FAILED: {head}"]
+                     + [f"{'Problem:':<{LABEL_WIDTH}}{p}" for p in report.problems])
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        summary = read_summary(args.bag)
+        with BagReader(args.bag) as reader:
+            summary = reader.summary
+            report = reader.verify() if args.verify else None
     except BagError as error:
         print(f"deepforge bag-info: {error}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(summary.to_dict(), indent=2))
+        content = summary.to_dict()
+        if report is not None:
+            content["verify"] = {**dataclasses.asdict(report), "ok": report.ok}
+        print(json.dumps(content, indent=2))
     else:
         print(format_info(summary))
-    return 0
+        if report is not None:
+            print(format_verify(report))
+    problems = report.problems if report is not None else summary.problems
+    for problem in problems:
+        print(f"deepforge bag-info: {problem}", file=sys.stderr)
+    return 1 if problems else 0

@@ -355,15 +355,21 @@ def run(args: argparse.Namespace) -> int:
     with reader:
         for note in reader.summary.notes:
             print(f"deepforge replay: note: {note}", file=sys.stderr)
+        for problem in reader.summary.problems:  # corruption skipped on opening
+            print(f"deepforge replay: problem: {problem}", file=sys.stderr)
         if args.rerun:
             try:
                 result = rerun_decisions(reader, args)
+            except BagError as error:  # a chunk found corrupt while reading
+                print(f"deepforge replay: {error}", file=sys.stderr)
+                return 1
             except (LookupError, RuntimeError, ValueError) as error:
                 print(f"deepforge replay: {error}", file=sys.stderr)
                 return 2
             print(json.dumps(result, indent=2, default=str) if args.json
                   else format_rerun(result))
-            return 0 if result["identical"] and result["applied_as_commanded"] else 1
+            ok = result["identical"] and result["applied_as_commanded"]
+            return 0 if ok and not reader.summary.problems else 1
         try:
             plan = select_topics(reader.summary, args.topics, args.namespace,
                                  clock=not args.no_clock)
@@ -379,7 +385,7 @@ def run(args: argparse.Namespace) -> int:
             report = replay(reader, plan, rate=args.rate, generate_clock=not args.no_clock,
                             clock_hz=args.clock_hz,
                             wait_for_subscribers_s=args.wait_for_subscribers)
-        except LookupError as error:
+        except (LookupError, BagError) as error:  # BagError: a chunk found corrupt
             print(f"deepforge replay: {error}", file=sys.stderr)
             return 1
         finally:
@@ -388,4 +394,4 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report.to_dict(), indent=2))
     else:
         print(format_report(report))
-    return 130 if report.interrupted else 0
+    return 130 if report.interrupted else (1 if reader.summary.problems else 0)

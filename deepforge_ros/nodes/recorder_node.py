@@ -8,6 +8,12 @@ closed by time (``flush_period_s``) and the file always ends in a valid footer, 
 killed with SIGKILL keeps everything but about the last flush period. On SIGINT or SIGTERM,
 ``run_node``'s shutdown path calls ``close``, which finalizes the bag (summary, statistics,
 ``metadata.yaml``). Publishes its progress on ``/diagnostics``.
+
+A full disk (ENOSPC, EDQUOT) or an I/O error stops the recording, not the node: the writer
+seals the bag with a summary and ``metadata.yaml`` that count only what is on disk, marked
+incomplete with the reason; the recorder logs one error, reports ERROR on ``/diagnostics``
+from then on (with the messages it could not record) and keeps running, so the rest of the
+graph is not disturbed.
 """
 
 from __future__ import annotations
@@ -27,12 +33,14 @@ from deepforge_ros.io.bag import (
     CUSTOM_RUN_ID_KEY,
     BagError,
     BagSummary,
+    BagWriteError,
     BagWriter,
     default_bag_directory,
 )
 from deepforge_ros.io.msg_types import message_class
 from deepforge_ros.io.msgdefs import MessageDefinitionError, normalize_type_name
 from deepforge_ros.nodes.common import (
+    ERROR,
     OK,
     WARN,
     DeepForgeNode,
@@ -107,6 +115,8 @@ class RecorderNode(DeepForgeNode):
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
         self._last_log_ns = 0
         self._summary: BagSummary | None = None
+        self._failure: BagWriteError | None = None
+        self.dropped = 0  # messages received after the recording stopped
         directory = (Path(self.param("output_dir")) if self.param("output_dir")
                      else default_bag_directory())
         recorded = [(t.name, t.type, t.qos) for t in topics.TOPICS]
@@ -137,7 +147,7 @@ class RecorderNode(DeepForgeNode):
         # Wall-clock timers: with use_sim_time, a stopped /clock must not stop the flushing.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._flush_timer = self.create_timer(
-            self.bag.flush_period_s / FLUSH_CHECKS_PER_PERIOD, self.bag.flush_if_due,
+            self.bag.flush_period_s / FLUSH_CHECKS_PER_PERIOD, self._flush_if_due,
             clock=steady)
         self._diagnostics_timer = self.create_timer(
             float(self.param("diagnostics_period_s")), self.on_diagnostics, clock=steady)
@@ -155,15 +165,40 @@ class RecorderNode(DeepForgeNode):
         """Write one received message. The log time is the receive time on the node's clock
         (system time, or sim time with use_sim_time), never before the previous one: readers
         of an unfinalized file expect log times in file order."""
+        if self._failure is not None:
+            self.dropped += 1
+            return
         now = self.get_clock().now().nanoseconds
         self._last_log_ns = max(now, self._last_log_ns)
-        self.bag.write(topic, data, self._last_log_ns, int(info.get("source_timestamp") or 0))
+        try:
+            self.bag.write(topic, data, self._last_log_ns,
+                           int(info.get("source_timestamp") or 0))
+        except BagWriteError as error:
+            self.dropped += 1
+            self._stopped(error)
+
+    def _flush_if_due(self) -> None:
+        if self._failure is not None:
+            return
+        try:
+            self.bag.flush_if_due()
+        except BagWriteError as error:
+            self._stopped(error)
+
+    def _stopped(self, error: BagWriteError) -> None:
+        """The bag could not be written further: say so once (log, /diagnostics ERROR)."""
+        self._failure = error
+        self._summary = error.summary
+        kept = error.summary.message_count if error.summary else 0
+        self.get_logger().error(f"{error} ({kept} messages in the sealed bag; the recorder "
+                                "keeps running but records nothing more)")
+        self.on_diagnostics()
 
     def _reconfigure(self) -> None:
         self.bag.flush_period_s = float(self.param("flush_period_s"))
         self._flush_timer.cancel()
         self._flush_timer = self.create_timer(
-            self.bag.flush_period_s / FLUSH_CHECKS_PER_PERIOD, self.bag.flush_if_due,
+            self.bag.flush_period_s / FLUSH_CHECKS_PER_PERIOD, self._flush_if_due,
             clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def status_values(self) -> dict[str, Any]:
@@ -179,6 +214,12 @@ class RecorderNode(DeepForgeNode):
         return values
 
     def on_diagnostics(self) -> None:
+        if self._failure is not None:
+            values = {"path": str(self.bag.path), "messages_in_bag": (
+                self._summary.message_count if self._summary else 0),
+                "messages_not_recorded": self.dropped, "incomplete": self.bag.failure}
+            self.diagnose(ERROR, f"recording stopped: {self.bag.failure}", values, "bag")
+            return
         if self.bag.closed:
             return
         level = OK if self.bag.message_count else WARN
@@ -188,10 +229,23 @@ class RecorderNode(DeepForgeNode):
     def close(self) -> None:
         """Finalize the bag (idempotent). Runs after the context is shut down, so it only
         touches the file, never the graph."""
-        if self._summary is not None or not hasattr(self, "bag"):
+        if not hasattr(self, "bag"):
+            return
+        if self._failure is not None:
+            kept = self._summary.message_count if self._summary else 0
+            print(f"bag incomplete: {self.bag.directory} ({kept} messages; "
+                  f"{self.dropped} received after the recording stopped): {self.bag.failure}",
+                  flush=True)
+            return
+        if self._summary is not None:
             return
         try:
             self._summary = self.bag.close()
+        except BagWriteError as error:
+            self._failure = error
+            self._summary = error.summary
+            print(f"[recorder] {error}", file=sys.stderr)
+            return
         except (BagError, OSError) as error:
             print(f"[recorder] could not finalize {self.bag.path}: {error}", file=sys.stderr)
             return
