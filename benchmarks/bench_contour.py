@@ -130,7 +130,7 @@ def main() -> None:
                         help="commit of the 'before' extractor; 'none' to time only 'after'")
     args = parser.parse_args()
     record: dict[str, Any] = {
-        "machine": describe(),
+        "machine": describe(uses_model=False),
         "target_median_ms_s1_s2": TARGET_MEDIAN_MS,
         "end_to_end_p99_target_ms": END_TO_END_P99_MS,
         "frames": ("IRCamera.render_plant, 320 x 240, 2 K noise, s0..s3 of "

@@ -124,7 +124,8 @@ def main() -> None:
     reference = WaitTimeMPC(TorchReference(sensor),
                             MPCSettings(optimizer="grid", grid_pruning=False))
     torch.set_num_threads(1)
-    record: dict[str, Any] = {"machine": describe(), "model_id": sensor.model_id,
+    record: dict[str, Any] = {"machine": describe(checkpoint=args.checkpoint),
+                              "model_id": sensor.model_id,
                               "case": PAPER_CASE.name, "targets_ms": TARGETS_MS,
                               "target_speedup": TARGET_SPEEDUP,
                               "hot_case": f"the same contours {HOT_OFFSET_K:+.0f} K: no candidate "

@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     cycle = time_cycles(args.cycles, refine=2)
-    record: dict[str, object] = {"machine": describe(),
+    record: dict[str, object] = {"machine": describe(uses_model=False),
                                  "target_s_per_cycle_one_core": TARGET_S_PER_CYCLE,
                                  "cycle": cycle}
     record["cycle_refine_1"] = time_cycles(max(3, args.cycles // 2), refine=1)

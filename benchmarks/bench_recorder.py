@@ -186,7 +186,7 @@ def main() -> None:
 
     from deepforge_ros.isolation import claim_domain, clean_shared_memory, isolated_env
 
-    record: dict[str, Any] = {"machine": describe()}
+    record: dict[str, Any] = {"machine": describe(uses_model=False)}
     record["writer_only"] = [writer_throughput(kind, count, compression)
                              for kind, count in (("event", 50_000), ("image", 300))
                              for compression in ("zstd", "lz4", "none")]

@@ -232,7 +232,8 @@ def main() -> None:
     plant, contours_c = plant_time(strategy, args.plant_reps)
     contours, rows = decision_inputs(3, contours_c, strategy.rows())
     record: dict[str, Any] = {
-        "machine": describe(), "checkpoint": source, "model_id": sensor.model_id or None,
+        "machine": describe(uses_model=bool(sensor.model_id), checkpoint=args.checkpoint),
+        "checkpoint": source, "model_id": sensor.model_id or None,
         "parameters": parameter_count(sensor.network),
         "target_batch1_ms": TARGET_BATCH1_MS,
         "latency": latency(sensor, contours, rows, args.calls),

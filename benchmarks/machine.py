@@ -1,13 +1,17 @@
-"""A description of the machine a benchmark ran on, stored beside every recorded result."""
+"""A description of the machine a benchmark ran on, and the provenance of what it measured
+(commit, dirty flag, model id, dataset hash: ``deepforge_ros.provenance``), stored beside every
+recorded result."""
 
 from __future__ import annotations
 
 import os
 import platform
-import subprocess
 from datetime import UTC, datetime
 from importlib.metadata import version
+from pathlib import Path
 from typing import Any
+
+from deepforge_ros.provenance import provenance
 
 
 def _cpu_model() -> str:
@@ -21,16 +25,11 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10, check=False)
-        return out.stdout.strip() or "unknown"
-    except OSError:
-        return "unknown"
-
-
-def describe() -> dict[str, Any]:
+def describe(uses_model: bool = True, checkpoint: Path | str | None = None,
+             model_id: str | None = None) -> dict[str, Any]:
+    """The machine and its load, and the result's provenance (``commit``, ``dirty``,
+    ``model_id``, ``dataset_sha256``: of ``checkpoint``, default the shipped soft sensor;
+    ``uses_model=False`` for benchmarks without one)."""
     load = os.getloadavg()
     return {
         "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -41,5 +40,5 @@ def describe() -> dict[str, Any]:
         "numpy": version("numpy"),
         "scipy": version("scipy"),
         "torch": version("torch"),
-        "commit": _git_commit(),
+        **provenance(model_id=model_id, checkpoint=checkpoint, uses_model=uses_model),
     }

@@ -72,6 +72,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"deepforge closed-loop: {error}", file=sys.stderr)
         return 2
     if args.output:
+        from deepforge_ros.provenance import provenance
+
+        report["provenance"] = provenance(
+            model_id=predictor.model_id if predictor is not None else None,
+            checkpoint=args.checkpoint, uses_model=predictor is not None,
+            command="deepforge closed-loop " + " ".join(sys.argv[2:]))
         save_report(report, args.output)
     if args.plot:
         from deepforge_ros.control.figures import plot_corrections

@@ -51,6 +51,7 @@ def write(path: Path | str, arrays: dict[str, Any], metadata: dict[str, Any]) ->
     validate_arrays(arrays, str(path))
     data = canonical(arrays)
     meta = {**metadata, **contract_metadata(), "content_sha256": content_checksum(data)}
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
     entries: dict[str, Any] = {**data, _METADATA_KEY: np.array(json.dumps(meta, default=str))}
     np.savez_compressed(tmp, **entries)

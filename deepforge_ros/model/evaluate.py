@@ -21,6 +21,7 @@ from deepforge_ros.dataset import Dataset
 from deepforge_ros.model.checkpoint import Checkpoint, load_checkpoint
 from deepforge_ros.model.data import Normalization, TensorSet, concat_tensors, prepare
 from deepforge_ros.model.network import DeepForgeNet
+from deepforge_ros.provenance import provenance
 
 DEFAULT_NOISE_K = 5.0
 
@@ -152,6 +153,8 @@ def evaluate(checkpoint: Checkpoint | Path | str, dataset: Dataset | Path | str,
         "split": split, "n_samples": len(tensors), "n_cycles": len(np.unique(cycles)),
         "ranges": {name: float(ranges[c]) for c, name in enumerate(layout.CHANNELS)},
         **_report(pred, true, ks, cycles, ranges, n_worst),
+        "provenance": provenance(model_id=ckpt.model_id, dataset_sha256=data.identity["sha256"],
+                                 trained_on_sha256=info.get("sha256")),
     }
     if noise_k > 0:
         noisy = predict_physical(ckpt.network, norm, noisy_contours(tensors, norm, noise_k,

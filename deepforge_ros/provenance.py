@@ -1,0 +1,80 @@
+"""Provenance of a recorded result: the code, whether it was committed, the model, the data.
+
+Every writer of a recorded result (``benchmarks/results/*.json``, ``docs/results/*.json``, a
+closed-loop ``--output`` report) stores ``provenance(...)`` beside its numbers, so that a result
+names the commit it was measured on, whether the working tree differed from that commit
+(``dirty``: ``git status --porcelain`` not empty, untracked files included), the soft sensor's
+``model_id`` and the sha256 of the dataset that model was trained on (or that was evaluated).
+Plain Python; git is asked once per call, and its absence reads as ``unknown``.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _git(*args: str, cwd: Path = _ROOT) -> str | None:
+    try:
+        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=30,
+                             check=False, cwd=cwd)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def git_state(cwd: Path = _ROOT) -> dict[str, Any]:
+    """``commit`` (full sha or ``unknown``), ``dirty`` (bool, or None outside a repository) and
+    ``dirty_paths`` (how many entries ``git status --porcelain`` lists)."""
+    head = _git("rev-parse", "HEAD", cwd=cwd)
+    status = _git("status", "--porcelain", cwd=cwd)
+    lines = [line for line in (status or "").splitlines() if line.strip()]
+    return {"commit": head.strip() if head else "unknown",
+            "dirty": None if status is None else bool(lines),
+            "dirty_paths": len(lines)}
+
+
+def checkpoint_identity(checkpoint: Path | str | None = None) -> dict[str, Any]:
+    """``model_id`` and ``dataset_sha256`` of a checkpoint (default: the shipped one)."""
+    from deepforge_ros.model.checkpoint import load_checkpoint
+    from deepforge_ros.model.inference import default_checkpoint_path
+
+    ckpt = load_checkpoint(checkpoint or default_checkpoint_path())
+    return {"model_id": ckpt.model_id, "dataset_sha256": ckpt.dataset.get("sha256"),
+            "checkpoint": str(ckpt.path) if ckpt.path else None}
+
+
+def provenance(model_id: str | None = None, dataset_sha256: str | None = None,
+               checkpoint: Path | str | None = None, uses_model: bool = True,
+               **extra: Any) -> dict[str, Any]:
+    """The provenance block of a recorded result.
+
+    Args:
+        model_id: the soft sensor's id; with ``dataset_sha256`` None it is looked up with the
+            checkpoint (``checkpoint``, default the shipped one) when ``uses_model``.
+        dataset_sha256: sha256 of the dataset the model was trained on (or evaluated on).
+        checkpoint: the checkpoint the result used, to read both from.
+        uses_model: False for results that involve no soft sensor (then both are None).
+        **extra: further keys to record (e.g. the command line).
+
+    Returns:
+        ``{"commit", "dirty", "dirty_paths", "model_id", "dataset_sha256", "date_utc", ...}``.
+    """
+    out: dict[str, Any] = {**git_state()}
+    if uses_model and (model_id is None or dataset_sha256 is None or checkpoint is not None):
+        identity = checkpoint_identity(checkpoint)
+        model_id = model_id or identity["model_id"]
+        dataset_sha256 = dataset_sha256 or identity["dataset_sha256"]
+        out["checkpoint"] = identity["checkpoint"]
+    out["model_id"] = model_id if uses_model else None
+    out["dataset_sha256"] = dataset_sha256 if uses_model else None
+    out["date_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
+    out.update(extra)
+    return out
+
+
+__all__ = ["checkpoint_identity", "git_state", "provenance"]
