@@ -25,8 +25,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.lines import Line2D
 
 from deepforge_ros import layout
+from deepforge_ros.grain_map import GRAIN_CMAP, grain_range_um
+from deepforge_ros.plots import VIOLATION_MARKER, grain_colorbar
 from deepforge_ros.spec import PartSpec, load_spec
 from sim_plant import calibration as cal
 from sim_plant.material import DEFAULT_MATERIAL, Material
@@ -147,8 +150,11 @@ def _draw_section(ax: Axes, state: np.ndarray, channel: int, spec: PartSpec,
             + [(r, c0) for r in rows[::-1]])
     ax.plot([r[p] for p in path], [z[p] for p in path], color="white", linestyle="--",
             linewidth=1.4)
+    if channel == layout.GRAIN_SIZE:  # an x on every node of field A above the limit
+        over = spec.mask & (state[channel] > spec.grain_size_limit_um)
+        ax.plot(r[over], z[over], **VIOLATION_MARKER)
     ax.set_aspect("equal")
-    ax.set_xlabel("r (mm)", fontsize=8)
+    ax.set_xlabel("r (mm), axis at 0", fontsize=8)
     ax.set_ylabel("z (mm), lower die at 0", fontsize=8)
     ax.tick_params(labelsize=7)
     return image
@@ -164,9 +170,10 @@ def plot_cases(path: Path, cases: list[tuple[str, cal.CaseOutcome]], spec: PartS
         state = outcome.final_state
         verdict = "MET" if outcome.met else "VIOLATED"
         for row in (0, 1):
-            img = _draw_section(axes[row, k], state, layout.GRAIN_SIZE, spec, limit - 20.0,
-                                limit + 20.0, "RdYlGn_r", level=limit)
-            fig.colorbar(img, ax=axes[row, k], fraction=0.05, label="grain size (um)")
+            low, high = grain_range_um(limit)
+            img = _draw_section(axes[row, k], state, layout.GRAIN_SIZE, spec, low, high,
+                                GRAIN_CMAP, level=limit)
+            grain_colorbar(fig, img, spec, ax=axes[row, k], fraction=0.05)
         node = outcome.worst_node
         axes[0, k].set_title(f"{title}\nmax in A {outcome.max_grain_a_um:.1f} um at node "
                              f"{node}: {verdict}", fontsize=9)
@@ -179,9 +186,14 @@ def plot_cases(path: Path, cases: list[tuple[str, cal.CaseOutcome]], spec: PartS
         axes[2, k].set_title("temperature after wait 3, min in A "
                              f"{outcome.min_temperature_a_c:.0f} C", fontsize=9)
         fig.colorbar(img, ax=axes[2, k], fraction=0.05, label="C (scale starts at Ar3)")
-    fig.suptitle(f"field A (white dashed): node rows {spec.rows[0]}-{spec.rows[1]}, cols "
-                 f"{spec.cols[0]}-{spec.cols[1]}; black: the {limit:g} um contour", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle("final fields on the deformed half-section (axis at r = 0, lower die at "
+                 f"z = 0); field A: node rows {spec.rows[0]}-{spec.rows[1]}, cols "
+                 f"{spec.cols[0]}-{spec.cols[1]}", fontsize=10)
+    handles = [Line2D([], [], color="grey", linestyle="--", label="field A (white dashed)"),
+               Line2D([], [], color="black", label=f"{limit:g} um contour (the limit)"),
+               Line2D([], [], label=f"node of field A above {limit:g} um", **VIOLATION_MARKER)]
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.legend(handles=handles, loc="lower center", ncols=3, fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -194,18 +206,25 @@ def plot_grid(path: Path, grid: cal.RestoreGrid, spec: PartSpec) -> None:
     fig, ax = plt.subplots(figsize=(7.2, 5.6))
     step = float(w[1] - w[0])
     extent = (w[0] - step / 2, w[-1] + step / 2, w[0] - step / 2, w[-1] + step / 2)
-    image = ax.imshow(g, origin="lower", extent=extent, cmap="RdYlGn_r",
-                      vmin=limit - 10.0, vmax=limit + 20.0)
-    fig.colorbar(image, ax=ax, label="max grain size in field A (um)")
+    low, high = grain_range_um(limit)
+    image = ax.imshow(g, origin="lower", extent=extent, cmap=GRAIN_CMAP, vmin=low, vmax=high)
+    bar = fig.colorbar(image, ax=ax, label="max grain size in field A (um)", extend="both")
+    bar.ax.axhline(limit, color="black", linewidth=2.0)
+    bar.ax.axhline(limit - spec.safety_margin_um, color="black", linewidth=1.3, linestyle="--")
     ax.contour(w, w, g, levels=[limit - spec.safety_margin_um, limit], colors=["k", "k"],
                linestyles=["--", "-"], linewidths=1.3)
+    ax.legend(handles=[
+        Line2D([], [], color="black", label=f"{limit:g} um: the limit (above: violated)"),
+        Line2D([], [], color="black", linestyle="--",
+               label=f"{limit - spec.safety_margin_um:g} um: the controller's target"),
+    ], loc="upper center", bbox_to_anchor=(0.5, -0.11), ncols=2, fontsize=8)
     for i in range(len(w)):
         for j in range(len(w)):
             ax.text(w[j], w[i], f"{g[i, j]:.1f}", ha="center", va="center", fontsize=5.5)
     ax.set_xticks(w)
     ax.set_yticks(w)
-    ax.set_xlabel("wt3 (s)")
-    ax.set_ylabel("wt2 (s)")
+    ax.set_xlabel("wait 3, wt3 (s)")
+    ax.set_ylabel("wait 2, wt2 (s)")
     ax.set_title(f"case 3: 1180 C, wt1 = 30 s, then (wt2, wt3)\nsolid: {limit:g} um, "
                  f"dashed: {limit - spec.safety_margin_um:g} um (limit - margin)", fontsize=10)
     fig.tight_layout()

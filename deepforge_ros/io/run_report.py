@@ -314,7 +314,7 @@ def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None =
         x = np.arange(layout.N_STROKES)
         ax_wait.bar(x, waits, color=[WAIT_COLORS[s] for s in sources], width=0.6)
         for xi, wait in zip(x, waits, strict=True):
-            ax_wait.text(xi, wait + 1.0, f"{wait:g}", ha="center", fontsize=7)
+            ax_wait.text(float(xi), wait + 1.0, f"{wait:g}", ha="center", fontsize=7)
         commanded = [(xi, c.wait_time_s) for xi, k in zip(x, steps, strict=True)
                      if (c := cycle.commands.get(k)) is not None]
         if commanded:
