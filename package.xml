@@ -29,7 +29,11 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- Not in rosdep's base keys: torch, mcap; installed from requirements-base.txt (pip). -->
+  <exec_depend>python3-cryptography</exec_depend>
+  <!-- Only keys that rosdep's rosdistro/rosdep/python.yaml defines are declared (checked against
+       ros/rosdistro). It defines none for torch (python3-pytorch-pip survives only as an
+       end-of-life migration alias), mcap, mcap-ros2-support or rosbags: those come from
+       requirements-base.txt (pip install -r requirements-base.txt), pinned there. -->
 
   <test_depend>python3-pytest</test_depend>
 

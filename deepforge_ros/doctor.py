@@ -19,7 +19,12 @@ from deepforge_ros.executables import EXECUTABLES
 PACKAGE = "deepforge_ros"
 MESSAGE_TYPES = ("PressEvent", "SurfaceTemperature", "MicrostructureField", "WaitTimeCommand")
 OK, WARN, FAIL = "ok", "warn", "fail"
-DOMAIN_ID_MAX = 101  # ROS 2 on Linux: 0-101 are safe for any participant count up to 120
+# ROS_DOMAIN_ID on Linux (the ROS 2 "domain ID" concept page): a domain's DDS participants use
+# UDP ports 7400 + 250 x id + offsets. Ids 0-101 stay below the kernel's ephemeral port range
+# (32768-60999 by default), 215-232 lie above it; 102-214 overlap it (a port the kernel hands to
+# some other socket blocks a participant), and above 232 the ports would exceed 65535.
+SAFE_DOMAIN_IDS = ((0, 101), (215, 232))
+DOMAIN_ID_LIMIT = 232
 DISCOVERY_RANGES = ("SUBNET", "LOCALHOST", "OFF", "SYSTEM_DEFAULT")
 
 
@@ -74,7 +79,8 @@ def check_ament_index() -> Check:
             missing.append(package)
     if missing:
         return Check("ament_index", FAIL, f"not in the ament index: {', '.join(missing)}",
-                     "build with `make setup` (colcon) and source env.sh")
+                     build_messages_fix() if missing == ["deepforge_msgs"]
+                     else "build with `make setup` (colcon) and source env.sh")
     lib = Path(prefixes[PACKAGE]) / "lib" / PACKAGE
     absent = [name for name in EXECUTABLES if not os.access(lib / name, os.X_OK)]
     if absent:
@@ -84,15 +90,57 @@ def check_ament_index() -> Check:
                  f"{len(EXECUTABLES)} executable(s) in lib/{PACKAGE}")
 
 
+def build_messages_fix() -> str:
+    """Exactly what to run to build deepforge_msgs next to deepforge_ros."""
+    root = Path(__file__).resolve().parents[1]  # the source tree (colcon --symlink-install)
+    if (root / "msg_schemas" / "package.xml").is_file():
+        schemas, package = root / "msg_schemas", root
+    else:  # an installed copy: name the paths in the source checkout
+        schemas, package = Path("<deepforge_ros source>/msg_schemas"), Path("<deepforge_ros "
+                                                                              "source>")
+    fix = (f"colcon stops at the package at the repository root, so build both packages: "
+           f"`colcon build --paths {schemas} {package} --symlink-install` in your workspace, "
+           f"then `source install/setup.bash`")
+    if (root / "scripts" / "setup.sh").is_file():
+        fix += f"; in this checkout without ROS installed: `make -C {root} setup` and " \
+               f"`source {root / 'env.sh'}`"
+    return fix
+
+
 def check_messages() -> Check:
     try:
         module = importlib.import_module("deepforge_msgs.msg")
+    except ImportError as error:
+        return Check("deepforge_msgs", FAIL, f"cannot load deepforge_msgs: {error}",
+                     build_messages_fix())
+    missing = [name for name in MESSAGE_TYPES if not hasattr(module, name)]
+    if missing:
+        return Check("deepforge_msgs", FAIL, f"deepforge_msgs has no {', '.join(missing)} "
+                     f"(built from older msg files)", build_messages_fix())
+    try:
         for name in MESSAGE_TYPES:
             getattr(module, name)()
-    except (ImportError, AttributeError) as error:
-        return Check("deepforge_msgs", FAIL, f"cannot load deepforge_msgs: {error}",
-                     "build msg_schemas/ with `make setup` and source env.sh")
+    except Exception as error:  # noqa: BLE001 - a C type support that does not load
+        return Check("deepforge_msgs", FAIL, f"deepforge_msgs imports but its type support "
+                     f"does not load: {type(error).__name__}: {error}", build_messages_fix())
     return Check("deepforge_msgs", OK, f"{len(MESSAGE_TYPES)} message types import")
+
+
+def domain_id_problem(domain: str) -> str | None:
+    """Why a ROS_DOMAIN_ID value is not safe on Linux (None when it is)."""
+    ranges = " or ".join(f"{low}-{high}" for low, high in SAFE_DOMAIN_IDS)
+    if not domain.isdigit():
+        return f"ROS_DOMAIN_ID={domain!r} is not a number (safe on Linux: {ranges})"
+    value = int(domain)
+    if any(low <= value <= high for low, high in SAFE_DOMAIN_IDS):
+        return None
+    if value > DOMAIN_ID_LIMIT:
+        return (f"ROS_DOMAIN_ID={value} is above {DOMAIN_ID_LIMIT}: its DDS ports (7400 + 250 x "
+                f"id + offsets) would exceed 65535 (safe on Linux: {ranges})")
+    return (f"ROS_DOMAIN_ID={value} maps to UDP ports {7400 + 250 * value}-"
+            f"{7400 + 250 * value + 249}, inside Linux's ephemeral port range (32768-60999 by "
+            f"default), where the kernel may give a participant's port to another socket "
+            f"(safe on Linux: {ranges})")
 
 
 def check_torch() -> Check:
@@ -116,9 +164,9 @@ def check_ros_environment() -> Check:
         notes.append("ROS_DOMAIN_ID unset (domain 0, shared with every other ROS graph on the "
                      "network)")
         status = WARN
-    elif not domain.isdigit() or int(domain) > DOMAIN_ID_MAX:
-        return Check("ros_environment", FAIL, f"ROS_DOMAIN_ID={domain!r} is not 0-{DOMAIN_ID_MAX}",
-                     f"export ROS_DOMAIN_ID=<0-{DOMAIN_ID_MAX}>, one per press cell")
+    elif (problem := domain_id_problem(domain)) is not None:
+        return Check("ros_environment", FAIL, problem,
+                     "export ROS_DOMAIN_ID=<0-101 or 215-232>, one per press cell")
     else:
         notes.append(f"ROS_DOMAIN_ID={domain}")
     if discovery is None:

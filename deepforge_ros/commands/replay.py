@@ -6,11 +6,11 @@ publishes them raw, so nothing is deserialized), with the recorded spacing of th
 divided by ``--rate``. Before the first message the player waits (``--wait-for-subscribers``)
 until every topic has a matched subscriber, so discovery does not eat the first messages.
 
-``/clock``: if the bag recorded ``/clock`` (the plant's sim time) and it is selected, those
-messages are replayed as recorded and no other clock is published: they are the time the
-recorded stamps refer to. Otherwise a clock is generated from the recorded log times (before
-each message and at ``--clock-hz`` in between), so ``use_sim_time`` nodes follow the bag's
-timeline. ``--no-clock`` publishes no ``/clock`` at all.
+``/clock``: if the bag recorded ``/clock`` (the plant's sim time), those messages are replayed
+as recorded, also when ``--topics`` does not name it, and no other clock is published: they are
+the time the recorded stamps refer to. Otherwise a clock is generated from the recorded log
+times (before each message and at ``--clock-hz`` in between), so ``use_sim_time`` nodes follow
+the bag's timeline. ``--no-clock`` publishes no ``/clock`` at all.
 
 ``--namespace NS`` moves the graph's relative topics (``press/events`` of any recorded press)
 to the namespace NS; ``/clock``, ``/diagnostics`` and topics outside the contract keep their
@@ -71,6 +71,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "diff their decisions (exit status 1 if any differs)")
     parser.add_argument("--checkpoint", default="",
                         help="--rerun: soft sensor checkpoint (default: the shipped model)")
+    parser.add_argument("--camera-topic", metavar="TOPIC",
+                        help="--rerun: the recorded topic of the IR frames, for a camera "
+                        "remapped with `deepforge run --camera-topic` or camera_topic:= "
+                        "(default: ir_camera/image of each press); the frames' encoding is "
+                        "read from each frame, as the soft sensor does")
     parser.add_argument("--raw-scale", type=float, default=10.0,
                         help="--rerun: counts per kelvin of 16UC1/mono16 frames")
     parser.add_argument("--raw-offset", type=float, default=1000.0,
@@ -114,15 +119,18 @@ def _matches(selector: str, name: str) -> bool:
 def select_topics(summary: BagSummary, selectors: Sequence[str] | None = None,
                   namespace: str | None = None, clock: bool = True) -> list[ReplayTopic]:
     """The topics to play: all recorded ones with messages, or those ``selectors`` name
-    (ValueError for a selector that matches none); ``/clock`` only if ``clock``."""
+    (ValueError for a selector that matches none); ``/clock`` only if ``clock``, and then the
+    recorded one whether or not it is selected (the time the recorded stamps refer to)."""
     recorded = [t for t in summary.topics if t.message_count > 0]
+    clock_recorded = any(t.name == topics.CLOCK.name for t in recorded)
     if selectors:
         unmatched = [s for s in selectors if not any(_matches(s, t.name) for t in recorded)]
         if unmatched:
             names = ", ".join(t.name for t in recorded) or "none"
             raise ValueError(f"no recorded topic matches {', '.join(unmatched)} (recorded with "
                              f"messages: {names})")
-        recorded = [t for t in recorded if any(_matches(s, t.name) for s in selectors)]
+        recorded = [t for t in recorded if any(_matches(s, t.name) for s in selectors)
+                    or (clock and clock_recorded and t.name == topics.CLOCK.name)]
     if not clock:
         recorded = [t for t in recorded if t.name != topics.CLOCK.name]
     return [ReplayTopic(t.name, retarget(t.name, namespace) if namespace is not None else t.name,
@@ -294,30 +302,75 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
         beside = (folder if folder.is_dir() else folder.parent) / auth.RUN_PUBLIC_KEY_NAME
         key_files = [beside] if beside.is_file() else []
     keys = auth.load_public_keys(key_files)  # KeyFileError is a ValueError: one line, exit 2
+    camera = camera_source(reader.summary, getattr(args, "camera_topic", None))
     sensor = SoftSensor.load(args.checkpoint or None)
     settings = RerunSettings(raw_scale=args.raw_scale, raw_offset=args.raw_offset)
-    stream = ((*(topics.split_name(message.topic) or ("", message.topic)), decoded,
-               message.log_time_ns) for message, decoded in recorded_inputs(reader))
+    names = RERUN_TOPICS if camera is None else (
+        camera[0], *(n for n in RERUN_TOPICS if n != topics.IR_IMAGE.name))
+
+    def contract_name(topic: str) -> tuple[str, str]:
+        if camera is not None and topic == camera[0]:
+            return camera[1], topics.IR_IMAGE.name
+        return topics.split_name(topic) or ("", topic)
+
+    stream = ((*contract_name(message.topic), decoded, message.log_time_ns)
+              for message, decoded in recorded_inputs(reader, names))
     result = rerun(stream, sensor, settings, keys or None)
     result["bag"] = str(reader.path)
     result["public_keys"] = [str(f) for f in key_files]
     return result
 
 
+def camera_source(summary: BagSummary, selector: str | None) -> tuple[str, str] | None:
+    """``--camera-topic``: (recorded topic, namespace of the press it belongs to), or None for
+    the contract's ``ir_camera/image``. The press is the one whose namespace the topic lies in,
+    else the bag's only press; ValueError when no recorded topic or no single press fits."""
+    if selector is None:
+        return None
+    recorded = [t.name for t in summary.topics if t.message_count > 0]
+    matching = [name for name in recorded if _matches(selector, name)]
+    if len(matching) != 1:
+        found = "no recorded topic" if not matching else f"{len(matching)} recorded topics"
+        raise ValueError(f"--camera-topic {selector}: {found} matches (recorded with "
+                         f"messages: {', '.join(recorded) or 'none'})")
+    presses = sorted({split[0] for name in recorded if (split := topics.split_name(name))
+                      and split[1] == topics.PRESS_EVENTS.name})
+    inside = [ns for ns in presses if matching[0].startswith(ns.rstrip("/") + "/")]
+    if inside:
+        return matching[0], max(inside, key=len)
+    if len(presses) == 1:
+        return matching[0], presses[0]
+    raise ValueError(f"--camera-topic {selector}: {matching[0]} lies in none of the presses' "
+                     f"namespaces ({', '.join(presses) or 'no press events recorded'})")
+
+
+def _equality(value: float, unit: str = "") -> str:
+    """A diff as exact equality or its size: what the re-run's numbers mean."""
+    return "exactly equal" if value == 0.0 else f"max abs diff {value:.3g}{unit}"
+
+
+def _verdict(result: dict[str, Any]) -> str:
+    """"decisions identical": every recorded command's plan and fallback flag equal to the
+    re-run's and no recorded contour or field missing from it (their values are reported
+    separately, as exactly equal or with their largest difference)."""
+    return "decisions identical" if result["identical"] else "decisions DIFFER"
+
+
 def format_rerun(result: dict[str, Any]) -> str:
-    """The diff as a table: one line per decision."""
+    """The diff as a table: one line per decision (``_verdict``, ``_equality``)."""
     from deepforge_ros.graph.audit import format_audit
 
     applied = result.get("applied_as_commanded", True)
     lines = [f"re-run of {result['bag']} with model {result['model_id']}: "
-             f"{'identical' if result['identical'] else 'DIFFERENT'}; the press "
+             f"{_verdict(result)}; the press "
              + ("applied the controller's commands" if applied else
                 "did NOT apply exactly the controller's commands (see below)")]
     for namespace, press in result["presses"].items():
-        lines.append(f"press {namespace}: contours max diff "
-                     f"{press['contours']['max_abs_diff_c']:.3g} C "
-                     f"({press['contours']['compared']} compared), fields max diff "
-                     f"{press['fields']['max_abs_diff']:.3g} ({press['fields']['compared']})")
+        lines.append(f"press {namespace}: contours "
+                     f"{_equality(press['contours']['max_abs_diff_c'], ' C')} "
+                     f"({press['contours']['compared']} compared), fields "
+                     f"{_equality(press['fields']['max_abs_diff'])} "
+                     f"({press['fields']['compared']} compared)")
         for d in press["decisions"]:
             mark = "" if d["same"] else "  <- differs"
             lines.append(f"  {d['workpiece_id']} wait {d['stroke_index']}: recorded "

@@ -18,6 +18,27 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from deepforge_ros.graph.topics import IR_IMAGE
+
+CAMERA_TOPIC = IR_IMAGE.name
+CAMERA_NODES = ("plant", "soft_sensor", "recorder")  # every node that publishes or reads it
+
+
+def camera_remaps(camera_topic: str) -> dict[str, list[str]]:
+    """The remappings that put every node using the camera on ``camera_topic`` (none for the
+    default); ValueError, with the reason, for a name that is no valid ROS topic name."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_topic_name import validate_topic_name
+
+    try:
+        validate_topic_name(camera_topic)
+    except InvalidTopicNameException as error:
+        reason = str(error).splitlines()[0].removeprefix("Invalid topic name: ")
+        raise ValueError(f"--camera-topic {camera_topic!r}: {reason}") from None
+    if camera_topic == CAMERA_TOPIC:
+        return {}
+    return {node: [f"{CAMERA_TOPIC}:={camera_topic}"] for node in CAMERA_NODES}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from deepforge_ros.control.closed_loop import SUITES
@@ -34,13 +55,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the shipped model)")
     parser.add_argument("--image-encoding", choices=("32FC1", "16UC1", "mono16"),
                         default="32FC1", help="IR frames of the simulated camera")
+    parser.add_argument("--camera-topic", default=CAMERA_TOPIC, metavar="TOPIC",
+                        help="the IR camera's topic, for every node that uses it (the plant's "
+                        "simulated camera, the soft sensor, the recorder), like the launch "
+                        f"file's camera_topic:= (default {CAMERA_TOPIC})")
     parser.add_argument("--bags", default="bags", help="where the run's bag directory goes")
     parser.add_argument("--param", action="append", default=[], metavar="NODE.NAME=VALUE",
                         help="any node parameter, e.g. plant.ir_noise_k=3.0 (YAML value)")
     parser.add_argument("--timeout", type=float, default=600.0,
                         help="give up (and stop everything) after this many seconds")
     parser.add_argument("--no-plot", action="store_true", help="skip the summary PNG")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON (only "
+                        "JSON on stdout; progress and errors go to stderr)")
 
 
 def parse_param(text: str) -> tuple[str, str, Any]:
@@ -87,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"--param {text!r}: unknown node {node!r} "
                                  f"({', '.join(overrides)})")
             overrides[node][name] = value
+        remaps = camera_remaps(args.camera_topic)
     except ValueError as error:
         print(f"deepforge run: {error}", file=sys.stderr)
         return 2
@@ -104,8 +131,9 @@ def run(args: argparse.Namespace) -> int:
     domain, lock = claim_domain()
     print(f"run {run_id}: scenario {args.scenario}, {args.cycles} cycle(s), {args.mode}"
           f"{f' x{args.rtf:g}' if args.mode == 'realtime' else ''}, ROS_DOMAIN_ID {domain} "
-          f"(loopback), bag {bag_dir}", flush=True)
-    graph = NodeGraph(log_dir, isolated_env(domain), args.namespace, overrides)
+          f"(loopback), bag {bag_dir}", file=sys.stderr if args.json else sys.stdout,
+          flush=True)
+    graph = NodeGraph(log_dir, isolated_env(domain), args.namespace, overrides, remaps)
     clock = time.monotonic()
     code = 0
     try:
