@@ -22,6 +22,12 @@ may call ``set_parameters`` of another node. Governance: no unauthenticated part
 join and read/write access control, discovery, liveliness and data encrypted (SROS2's
 default). Keys are EC P-256, certificates SHA-256; private keys are mode 0600.
 
+Command keys (application-level authentication, SECURITY.md, independent of DDS Security): per
+press, the controller's Ed25519 key pair for signing wait-time commands, the private key in the
+mpc enclave (``command.key``, mode 0600) and its public key in the plant enclave
+(``command.pub``): ``mpc_node -p signing_key:=.../mpc/command.key`` and ``plant_node -p
+command_public_keys:=.../plant/command.pub`` (``--no-command-keys`` leaves them out).
+
 A node uses its enclave with ``--ros-args --enclave /deepforge/mpc`` and
 ``ROS_SECURITY_KEYSTORE=KEYSTORE ROS_SECURITY_ENABLE=true ROS_SECURITY_STRATEGY=Enforce``, on
 an rmw_fastrtps whose Fast DDS was built with security (not the PyPI wheels: SECURITY.md).
@@ -40,7 +46,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-from deepforge_ros.graph import topics
+from deepforge_ros.graph import auth, topics
 
 NODES = (topics.PLANT_NODE, topics.SOFT_SENSOR_NODE, topics.MPC_NODE, topics.RECORDER_NODE)
 OPERATOR = "operator"
@@ -280,6 +286,20 @@ def create_keystore(root: Path, presses: list[str], days: int = VALID_DAYS) -> l
     return [g.enclave for g in grants]
 
 
+def create_command_keys(root: Path, presses: list[str]) -> list[str]:
+    """Per press (or one for any press), the controller's command key pair: the private key
+    into the mpc enclave, the public key into the plant enclave; returns "enclave: key id"."""
+    made = []
+    for press in presses or [None]:
+        prefix = root / "enclaves" / "deepforge" / (press or "")
+        _, public, key_id = auth.generate_key_pair(prefix / topics.MPC_NODE, "command")
+        plant_dir = prefix / topics.PLANT_NODE
+        (plant_dir / public.name).write_bytes(public.read_bytes())
+        public.unlink()  # the controller needs only its private key
+        made.append(f"{press or 'any press'}: command key {key_id}")
+    return made
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else "")
     parser.add_argument("keystore", type=Path, help="directory to create (must be empty)")
@@ -287,9 +307,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="press namespaces: one enclave per node and press, each limited "
                         "to its own press's topics (default: one per node, any press)")
     parser.add_argument("--days", type=int, default=VALID_DAYS, help="certificate validity")
+    parser.add_argument("--no-command-keys", action="store_true",
+                        help="no Ed25519 command key pair (mpc: command.key, plant: command.pub)")
     args = parser.parse_args(argv)
-    names = create_keystore(args.keystore, [p.strip("/") for p in args.press], args.days)
+    presses = [p.strip("/") for p in args.press]
+    names = create_keystore(args.keystore, presses, args.days)
     print(f"keystore {args.keystore}: enclaves {' '.join(names)}")
+    if not args.no_command_keys:
+        for line in create_command_keys(args.keystore, presses):
+            print(f"  {line}")
     return 0
 
 

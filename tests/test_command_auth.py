@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -366,9 +365,9 @@ def rerun(bag: Path, *args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.fixture(scope="module")
-def defended(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str, Attackers]]:
+def defended(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, Attackers]:
     root = tmp_path_factory.mktemp("defended")
-    yield attacked_run(root, True, [("intruder", "forge", NS, "intruder", "60", "1"),
+    return attacked_run(root, True, [("intruder", "forge", NS, "intruder", "60", "1"),
                                     ("posing", "forge", NS, "mpc", "1", "60"),
                                     ("replayer", "replay", NS, "replayer", "60", "1")])
 

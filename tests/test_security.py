@@ -210,6 +210,24 @@ def test_the_keystore_has_the_sros2_layout(keystore: Path) -> None:
     assert not [p for p in enclaves.rglob("*") if p.name.startswith("ca.key")]
 
 
+def test_the_keystore_holds_one_command_key_pair_per_press_split_between_mpc_and_plant(
+        keystore: Path, press_keystore: Path) -> None:
+    from deepforge_ros.graph import auth
+
+    ids = set()
+    for root, prefixes in ((keystore, [""]), (press_keystore, ["sec1/", "sec2/"])):
+        for prefix in prefixes:
+            base = root / "enclaves" / "deepforge" / prefix
+            private, public = base / "mpc" / "command.key", base / "plant" / "command.pub"
+            assert private.stat().st_mode & 0o777 == 0o600
+            signer = auth.CommandSigner.from_file(private)
+            assert list(auth.load_public_keys([public])) == [signer.key_id]
+            assert not (base / "mpc" / "command.pub").exists()
+            assert not list((base / "plant").glob("*.key"))  # the press holds no private key
+            ids.add(signer.key_id)
+    assert len(ids) == 3  # one controller key per press: press1's cannot command press2
+
+
 def test_certificates_and_signed_documents_verify_against_the_keystore_ca(
         keystore: Path, tmp_path: Path) -> None:
     enclaves = keystore / "enclaves"
