@@ -246,8 +246,9 @@ class Estimator:
             else:
                 cycle = self.tracker.get(event.workpiece_id)
                 limits = self.plausibility
-                problem = background_problem(frame.temperature_c, limits) or contour_problem(
-                    values, limits, cycle.nominal_oven_temperature_c if cycle else None)
+                problem = contour_problem(
+                    values, limits, cycle.nominal_oven_temperature_c if cycle else None
+                ) or background_problem(frame.temperature_c, limits)
                 if problem is not None:
                     self.counts["contours_implausible"] += 1
                     contour = self._invalid(event, index, f"implausible contour: {problem}",
