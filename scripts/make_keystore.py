@@ -290,8 +290,8 @@ def create_command_keys(root: Path, presses: list[str]) -> list[str]:
     """Per press (or one for any press), the controller's command key pair: the private key
     into the mpc enclave, the public key into the plant enclave; returns "enclave: key id"."""
     made = []
-    for press in presses or [None]:
-        prefix = root / "enclaves" / "deepforge" / (press or "")
+    for press in presses or [""]:
+        prefix = root / "enclaves" / "deepforge" / press
         _, public, key_id = auth.generate_key_pair(prefix / topics.MPC_NODE, "command")
         plant_dir = prefix / topics.PLANT_NODE
         (plant_dir / public.name).write_bytes(public.read_bytes())
