@@ -7,10 +7,29 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from deepforge_ros.parallel import add_cluster_arguments
 from deepforge_ros.spec import DEFAULT_SPEC_FILE
+
+if TYPE_CHECKING:
+    from deepforge_ros.control.closed_loop import Scenario
+
+
+def scenario_from_options(oven_c: float, transport_s: float, forced_first_wait_s: float | None,
+                          ir_noise_k: float) -> Scenario:
+    """The scenario the options describe: the paper case (``PAPER_CASE``, its label) when they
+    are its values, which are the defaults; else a "custom" one named by its values."""
+    from deepforge_ros.control.closed_loop import PAPER_CASE, Scenario
+
+    paper = (PAPER_CASE.oven_temperature_c, PAPER_CASE.transport_time_s,
+             PAPER_CASE.forced_first_wait_s, PAPER_CASE.ir_noise_k)
+    if (oven_c, transport_s, forced_first_wait_s, ir_noise_k) == paper:
+        return PAPER_CASE
+    forced = "none" if forced_first_wait_s is None else f"{forced_first_wait_s:g} s"
+    return Scenario(f"custom: oven {oven_c:g} C, transport {transport_s:g} s, first wait "
+                    f"{forced}, IR noise {ir_noise_k:g} K", oven_c, transport_s,
+                    forced_first_wait_s, ir_noise_k)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +59,6 @@ def run(args: argparse.Namespace) -> int:
     from deepforge_ros.control.closed_loop import (
         SUITES,
         ClosedLoop,
-        Scenario,
         run_suite,
         save_report,
     )
@@ -63,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         scenarios = SUITES[args.suite]()
     else:
         forced = None if args.forced_first_wait < 0 else args.forced_first_wait
-        scenarios = [Scenario("custom", args.oven, args.transport, forced, args.ir_noise)]
+        scenarios = [scenario_from_options(args.oven, args.transport, forced, args.ir_noise)]
     try:
         with cluster(args.workers, args.scheduler) as client:
             report = run_suite(loop, scenarios, list(args.controllers), client=client,
