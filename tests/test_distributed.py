@@ -199,3 +199,20 @@ def test_a_malformed_or_unreachable_scheduler_is_one_clear_error() -> None:
     with pytest.raises(ClusterError, match=r"no Dask scheduler at tcp://127.0.0.1:9"), \
             cluster(scheduler="tcp://127.0.0.1:9", connect_timeout_s=2.0):
         pass
+
+
+@pytest.mark.parametrize("argv", [
+    ["dataset", "--cycles", "2", "--seed", "1", "--scheduler", "localhost:8786"],
+    ["dataset", "--cycles", "2", "--seed", "1", "--workers", "0"],
+    ["closed-loop", "--controllers", "open-loop", "--scheduler", "8786"],
+])
+def test_commands_refuse_a_bad_cluster_option_in_one_line(
+        argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from deepforge_ros.cli import main
+
+    if argv[0] == "dataset":
+        argv = [*argv, "--output", str(tmp_path / "x.npz"), "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"deepforge {argv[0]}: "), err
+    assert "--scheduler must look like" in err or "--workers must be >= 1" in err
