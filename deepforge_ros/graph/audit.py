@@ -132,7 +132,8 @@ def format_audit(result: dict[str, Any], indent: str = "  ") -> list[str]:
            if result["authenticated"] else "NOT verified (no public key given)")
     n = len(result["waits"])
     lines = [f"{indent}applied waits vs the controller's commands ({how}): "
-             + ("all as commanded" if result["ok"] else
+             + ("no wait recorded" if result["ok"] and not n else
+                "all as commanded" if result["ok"] else
                 f"{len(result['differences'])} of {n} waits differ, "
                 f"{len(result['rejected'])} command(s) rejected by the press, "
                 f"{len(result['foreign_commands'])} foreign command(s) recorded")]
