@@ -190,3 +190,52 @@ def test_foxglove_decodes_lz4_chunks(fresh_bag: Path, tmp_path: Path,
     for name, messages in reference.items():
         assert [m["data"] for m in decoded[name]["messages"]] == [as_json(r) for _, r in
                                                                   messages], name
+
+
+LAYOUT = Path(__file__).resolve().parents[1] / "deepforge_ros" / "config" / "foxglove_layout.json"
+PANEL_TYPES = {"Image", "Plot", "DiagnosticSummary", "DiagnosticStatusPanel"}
+
+
+def _leaves(node: Any) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    assert set(node) >= {"first", "second", "direction"}, node
+    assert node["direction"] in ("row", "column")
+    return _leaves(node["first"]) + _leaves(node["second"])
+
+
+def _field_exists(type_name: str, path: list[str]) -> bool:
+    from deepforge_ros.io.msg_types import message_class
+
+    fields = message_class(type_name).get_fields_and_field_types()
+    return path[0] in fields
+
+
+def test_the_shipped_layout_shows_recorded_topics_and_fields() -> None:
+    """deepforge_ros/config/foxglove_layout.json: a Foxglove layout (configById, layout tree,
+    globalVariables, ...) whose panels read topics and fields the press cell records."""
+    layout = json.loads(LAYOUT.read_text())
+    assert {"configById", "layout", "globalVariables", "userNodes", "playbackConfig"} <= set(
+        layout)
+    assert sorted(_leaves(layout["layout"])) == sorted(layout["configById"])
+    recorded = {topics.resolve(t.name, "/press1"): t.type for t in topics.TOPICS}
+    kinds = set()
+    for panel_id, config in layout["configById"].items():
+        kind = panel_id.split("!")[0]
+        kinds.add(kind)
+        assert kind in PANEL_TYPES, panel_id
+        if kind == "Image":
+            topic = config["imageMode"]["imageTopic"]
+            assert recorded[topic] == "sensor_msgs/msg/Image"
+        elif kind == "Plot":
+            for path in config["paths"]:
+                topic, _, rest = path["value"].partition(".")
+                topic = topic.split("{")[0]  # a filter such as {phase==3}
+                assert topic in recorded, path
+                assert _field_exists(recorded[topic], rest.split(".")), path
+        else:
+            assert config["topicToRender"] == topics.DIAGNOSTICS.name
+    assert kinds == PANEL_TYPES
+    images = {c["imageMode"]["imageTopic"] for i, c in layout["configById"].items()
+              if i.startswith("Image")}
+    assert images == {"/press1/ir_camera/image", "/press1/deepforge/grain_size_image"}
