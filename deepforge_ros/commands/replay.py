@@ -353,7 +353,7 @@ def _verdict(result: dict[str, Any]) -> str:
     """"decisions identical": every recorded command's plan and fallback flag equal to the
     re-run's and no recorded contour or field missing from it (their values are reported
     separately, as exactly equal or with their largest difference)."""
-    return "decisions identical" if result["identical"] else "decisions DIFFER"
+    return "decisions identical" if result["identical"] else "DIFFERENT decisions"
 
 
 def format_rerun(result: dict[str, Any]) -> str:
