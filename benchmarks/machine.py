@@ -25,6 +25,19 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def _model(uses_model: bool, checkpoint: Path | str | None,
+           model_id: str | None) -> dict[str, Any]:
+    """model_id and training-set sha256 of the checkpoint (default: the shipped one)."""
+    if not uses_model:
+        return {}
+    from deepforge_ros.model.checkpoint import load_checkpoint
+    from deepforge_ros.model.inference import default_checkpoint_path
+
+    ckpt = load_checkpoint(checkpoint or default_checkpoint_path())
+    return {"model_id": model_id or ckpt.model_id, "dataset_sha256": ckpt.dataset.get("sha256"),
+            "checkpoint": str(ckpt.path) if ckpt.path else None}
+
+
 def describe(uses_model: bool = True, checkpoint: Path | str | None = None,
              model_id: str | None = None) -> dict[str, Any]:
     """The machine and its load, and the result's provenance (``commit``, ``dirty``,
@@ -40,5 +53,5 @@ def describe(uses_model: bool = True, checkpoint: Path | str | None = None,
         "numpy": version("numpy"),
         "scipy": version("scipy"),
         "torch": version("torch"),
-        **provenance(model_id=model_id, checkpoint=checkpoint, uses_model=uses_model),
+        **provenance(**_model(uses_model, checkpoint, model_id)),
     }

@@ -5,7 +5,8 @@ closed-loop ``--output`` report) stores ``provenance(...)`` beside its numbers, 
 names the commit it was measured on, whether the working tree differed from that commit
 (``dirty``: ``git status --porcelain`` not empty, untracked files included), the soft sensor's
 ``model_id`` and the sha256 of the dataset that model was trained on (or that was evaluated).
-Plain Python; git is asked once per call, and its absence reads as ``unknown``.
+Plain Python (no model, no ROS); git is asked once per call, its absence reads as
+``unknown``.
 """
 
 from __future__ import annotations
@@ -38,43 +39,20 @@ def git_state(cwd: Path = _ROOT) -> dict[str, Any]:
             "dirty_paths": len(lines)}
 
 
-def checkpoint_identity(checkpoint: Path | str | None = None) -> dict[str, Any]:
-    """``model_id`` and ``dataset_sha256`` of a checkpoint (default: the shipped one)."""
-    from deepforge_ros.model.checkpoint import load_checkpoint
-    from deepforge_ros.model.inference import default_checkpoint_path
-
-    ckpt = load_checkpoint(checkpoint or default_checkpoint_path())
-    return {"model_id": ckpt.model_id, "dataset_sha256": ckpt.dataset.get("sha256"),
-            "checkpoint": str(ckpt.path) if ckpt.path else None}
-
-
 def provenance(model_id: str | None = None, dataset_sha256: str | None = None,
-               checkpoint: Path | str | None = None, uses_model: bool = True,
                **extra: Any) -> dict[str, Any]:
     """The provenance block of a recorded result.
 
     Args:
-        model_id: the soft sensor's id; with ``dataset_sha256`` None it is looked up with the
-            checkpoint (``checkpoint``, default the shipped one) when ``uses_model``.
+        model_id: the soft sensor's id (None: the result involves no soft sensor).
         dataset_sha256: sha256 of the dataset the model was trained on (or evaluated on).
-        checkpoint: the checkpoint the result used, to read both from.
-        uses_model: False for results that involve no soft sensor (then both are None).
-        **extra: further keys to record (e.g. the command line).
+        **extra: further keys to record (e.g. the command line, the checkpoint's path).
 
     Returns:
         ``{"commit", "dirty", "dirty_paths", "model_id", "dataset_sha256", "date_utc", ...}``.
     """
-    out: dict[str, Any] = {**git_state()}
-    if uses_model and (model_id is None or dataset_sha256 is None or checkpoint is not None):
-        identity = checkpoint_identity(checkpoint)
-        model_id = model_id or identity["model_id"]
-        dataset_sha256 = dataset_sha256 or identity["dataset_sha256"]
-        out["checkpoint"] = identity["checkpoint"]
-    out["model_id"] = model_id if uses_model else None
-    out["dataset_sha256"] = dataset_sha256 if uses_model else None
-    out["date_utc"] = datetime.now(UTC).isoformat(timespec="seconds")
-    out.update(extra)
-    return out
+    return {**git_state(), "model_id": model_id, "dataset_sha256": dataset_sha256,
+            "date_utc": datetime.now(UTC).isoformat(timespec="seconds"), **extra}
 
 
-__all__ = ["checkpoint_identity", "git_state", "provenance"]
+__all__ = ["git_state", "provenance"]

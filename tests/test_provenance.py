@@ -31,12 +31,12 @@ def test_dirty_flag_follows_git_status(tmp_path: Path) -> None:
     assert outside["commit"] == "unknown" and outside["dirty"] is None
 
 
-def test_model_and_dataset_of_the_checkpoint() -> None:
+def test_model_and_dataset_are_recorded_as_given() -> None:
     ckpt = load_checkpoint(default_checkpoint_path())
-    record = provenance()
+    record = provenance(ckpt.model_id, ckpt.dataset["sha256"], command="x")
     assert record["model_id"] == ckpt.model_id
     assert record["dataset_sha256"] == ckpt.dataset["sha256"]
-    assert {"commit", "dirty", "date_utc"} <= set(record)
-    plain = provenance(uses_model=False, command="x")
+    assert {"commit", "dirty", "dirty_paths", "date_utc"} <= set(record)
+    assert record["command"] == "x"
+    plain = provenance()
     assert plain["model_id"] is None and plain["dataset_sha256"] is None
-    assert plain["command"] == "x"

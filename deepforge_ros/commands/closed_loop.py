@@ -94,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
 
         report["provenance"] = provenance(
             model_id=predictor.model_id if predictor is not None else None,
-            checkpoint=args.checkpoint, uses_model=predictor is not None,
+            dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
+                            if predictor is not None else None),
             command="deepforge closed-loop " + " ".join(sys.argv[2:]))
         save_report(report, args.output)
     if args.plot:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
-from deepforge_ros.graph import topics
+from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit
 from deepforge_ros.graph.auth import PublicKeys
 from deepforge_ros.graph.data import Command, Contour, Fields, Frame, Source
@@ -73,8 +73,6 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
     Returns:
         The per-press diff and audit (JSON-ready).
     """
-    from deepforge_ros.nodes import convert
-
     s = settings or RerunSettings()
     presses: dict[str, _Press] = {}
 
@@ -105,25 +103,25 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
             except ImageDecodeError:
                 p.frames_rejected += 1
                 continue
-            feed(p, p.estimator.on_frame(Frame(convert.stamp_ns(msg.header.stamp), image),
+            feed(p, p.estimator.on_frame(Frame(decode.stamp_ns(msg.header.stamp), image),
                                          now), [])
         elif name == topics.PRESS_EVENTS.name:
-            event = convert.event_from_msg(msg)
+            event = decode.event_from_msg(msg)
             p.audit.on_event(event)
             contours, fields = p.estimator.on_event(event, now)
             feed(p, contours, fields)
             for command in p.decider.on_event(event):
                 p.commands[(command.workpiece_id, command.stroke_index)] = command
         elif name == topics.WAIT_TIME_CMD.name:
-            command = convert.command_from_msg(msg)
+            command = decode.command_from_msg(msg)
             if p.audit.on_command(command):
                 p.recorded_commands.setdefault((command.workpiece_id, command.stroke_index),
                                                command)
         elif name == topics.SURFACE_TEMPERATURE.name:
-            contour = convert.contour_from_msg(msg)
+            contour = decode.contour_from_msg(msg)
             p.recorded_contours.setdefault((contour.workpiece_id, contour.contour_index), contour)
         elif name == topics.FIELDS.name:
-            recorded = convert.fields_from_msg(msg)
+            recorded = decode.fields_from_msg(msg)
             if recorded.source == Source.SOFT_SENSOR:
                 p.recorded_fields.setdefault((recorded.workpiece_id, recorded.stroke_index),
                                              recorded)

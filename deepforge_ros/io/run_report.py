@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from deepforge_ros import layout
-from deepforge_ros.graph import topics
+from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit, format_audit
 from deepforge_ros.graph.auth import PublicKeys
 from deepforge_ros.graph.data import Command, Event, Fields, Phase, Source
@@ -106,7 +106,6 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
     from rclpy.serialization import deserialize_message
 
     from deepforge_ros.io.msg_types import message_class
-    from deepforge_ros.nodes import convert
 
     presses: dict[str, PressReport] = {}
     classes: dict[str, Any] = {}
@@ -125,11 +124,11 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
         cls = classes.setdefault(type_name, message_class(type_name))
         msg = deserialize_message(cdr, cls)
         if name == topics.PRESS_EVENTS.name:
-            event = convert.event_from_msg(msg)
+            event = decode.event_from_msg(msg)
             press.audit.on_event(event)
             _apply_event(press, event, log_ns)
         elif name == topics.WAIT_TIME_CMD.name:
-            command = convert.command_from_msg(msg)
+            command = decode.command_from_msg(msg)
             if not press.audit.on_command(command):
                 continue  # not the controller's decision (listed by the audit)
             cycle = press.cycles.setdefault(command.workpiece_id,
@@ -139,7 +138,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
             if k in cycle.stroke_start_log_ns and k not in cycle.latency_ms:
                 cycle.latency_ms[k] = (log_ns - cycle.stroke_start_log_ns[k]) / 1e6
         else:
-            fields = convert.fields_from_msg(msg)
+            fields = decode.fields_from_msg(msg)
             cycle = press.cycles.setdefault(fields.workpiece_id, CycleReport(fields.workpiece_id))
             target = cycle.truth if fields.source == Source.GROUND_TRUTH else cycle.predicted
             target[fields.stroke_index] = fields

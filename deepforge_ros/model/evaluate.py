@@ -153,8 +153,8 @@ def evaluate(checkpoint: Checkpoint | Path | str, dataset: Dataset | Path | str,
         "split": split, "n_samples": len(tensors), "n_cycles": len(np.unique(cycles)),
         "ranges": {name: float(ranges[c]) for c, name in enumerate(layout.CHANNELS)},
         **_report(pred, true, ks, cycles, ranges, n_worst),
-        "provenance": provenance(model_id=ckpt.model_id, dataset_sha256=data.identity["sha256"],
-                                 trained_on_sha256=info.get("sha256")),
+        "provenance": provenance(model_id=ckpt.model_id, dataset_sha256=info.get("sha256"),
+                                 evaluated_on_sha256=data.identity["sha256"]),
     }
     if noise_k > 0:
         noisy = predict_physical(ckpt.network, norm, noisy_contours(tensors, norm, noise_k,

@@ -18,16 +18,16 @@ from deepforge_ros.graph.data import (
     Contour,
     Event,
     Fields,
-    Phase,
-    Source,
+)
+from deepforge_ros.graph.decode import (  # noqa: F401  (re-exported: one place for the mapping)
+    NS,
+    command_from_msg,
+    contour_from_msg,
+    event_from_msg,
+    fields_from_msg,
+    stamp_ns,
 )
 from deepforge_ros.ir.image import encode_raw_counts
-
-NS = 1_000_000_000
-
-
-def stamp_ns(stamp: Time) -> int:
-    return int(stamp.sec) * NS + int(stamp.nanosec)
 
 
 def to_stamp(ns: int) -> Time:
@@ -37,18 +37,6 @@ def to_stamp(ns: int) -> Time:
 def _f32(values: npt.ArrayLike) -> array.array[float]:
     # array.array fills a float32[] field ~100x faster than a numpy array (measured)
     return array.array("f", np.asarray(values, dtype=np.float32).ravel().tobytes())
-
-
-def event_from_msg(msg: PressEvent) -> Event:
-    try:
-        phase = Phase(int(msg.phase))
-    except ValueError as error:
-        raise ValueError(f"unknown press event phase {msg.phase}") from error
-    return Event(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index), phase,
-                 float(msg.upsetting_time_s), float(msg.height_strain),
-                 float(msg.transport_time_s), float(msg.wait_time_s),
-                 bool(msg.wait_time_is_default), float(msg.nominal_oven_temperature_c),
-                 msg.detail)
 
 
 def event_to_msg(event: Event, frame_id: str = "press") -> PressEvent:
@@ -68,13 +56,6 @@ def event_to_msg(event: Event, frame_id: str = "press") -> PressEvent:
     return msg
 
 
-def contour_from_msg(msg: SurfaceTemperature) -> Contour:
-    values = np.asarray(msg.temperature_c, dtype=np.float32)
-    return Contour(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.contour_index), values,
-                   bool(msg.valid) and values.shape == (layout.N_CONTOUR,), msg.detail,
-                   float(msg.frame_age_s))
-
-
 def contour_to_msg(contour: Contour, frame_id: str = "ir_camera") -> SurfaceTemperature:
     msg = SurfaceTemperature()
     msg.header.stamp = to_stamp(contour.stamp_ns)
@@ -86,17 +67,6 @@ def contour_to_msg(contour: Contour, frame_id: str = "ir_camera") -> SurfaceTemp
     msg.detail = contour.detail[:500]
     msg.frame_age_s = float(contour.frame_age_s)
     return msg
-
-
-def fields_from_msg(msg: MicrostructureField) -> Fields:
-    data = np.asarray(msg.data, dtype=np.float32)
-    if (msg.rows, msg.cols) != (layout.N_ROWS, layout.N_COLS) or data.size != np.prod(
-            layout.STATE_SHAPE):
-        raise ValueError(f"fields of {msg.rows} x {msg.cols} with {data.size} values, expected "
-                         f"{layout.STATE_SHAPE}")
-    return Fields(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
-                  Source(int(msg.source)), msg.model_id, data.reshape(layout.STATE_SHAPE),
-                  float(msg.inference_time_ms))
 
 
 def fields_to_msg(fields: Fields, frame_id: str = "workpiece") -> MicrostructureField:
@@ -111,16 +81,6 @@ def fields_to_msg(fields: Fields, frame_id: str = "workpiece") -> Microstructure
     msg.data = _f32(fields.data)
     msg.inference_time_ms = float(fields.inference_time_ms)
     return msg
-
-
-def command_from_msg(msg: WaitTimeCommand) -> Command:
-    return Command(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
-                   float(msg.wait_time_s), tuple(float(w) for w in msg.planned_wait_times_s),
-                   float(msg.predicted_cost), float(msg.predicted_violations),
-                   float(msg.predicted_wait_cost), float(msg.predicted_max_grain_size_um),
-                   float(msg.solve_time_ms), msg.optimizer, msg.model_id, bool(msg.fallback),
-                   msg.detail, key_id=msg.key_id, sequence=int(msg.sequence),
-                   signature=bytes(msg.signature))
 
 
 def command_to_msg(command: Command, frame_id: str = "press") -> WaitTimeCommand:

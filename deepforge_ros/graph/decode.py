@@ -1,0 +1,67 @@
+"""Recorded or received ROS messages -> the plain data of ``deepforge_ros.graph.data``.
+
+ROS-free: the decoders read message fields by name, so they take the classes rclpy
+deserializes to, the ones rosbags' CDR deserializer builds (``deepforge_ros.io.cdr``) and any
+object with the same attributes. ``deepforge_ros.nodes.convert`` re-exports them next to the
+encoders (which need the generated message classes).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from deepforge_ros import layout
+from deepforge_ros.graph.data import Command, Contour, Event, Fields, Phase, Source
+
+NS = 1_000_000_000
+
+
+def stamp_ns(stamp: Any) -> int:
+    """A ``builtin_interfaces/Time`` as integer nanoseconds."""
+    return int(stamp.sec) * NS + int(stamp.nanosec)
+
+
+def event_from_msg(msg: Any) -> Event:
+    try:
+        phase = Phase(int(msg.phase))
+    except ValueError as error:
+        raise ValueError(f"unknown press event phase {msg.phase}") from error
+    return Event(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index), phase,
+                 float(msg.upsetting_time_s), float(msg.height_strain),
+                 float(msg.transport_time_s), float(msg.wait_time_s),
+                 bool(msg.wait_time_is_default), float(msg.nominal_oven_temperature_c),
+                 msg.detail)
+
+
+def contour_from_msg(msg: Any) -> Contour:
+    values = np.asarray(msg.temperature_c, dtype=np.float32)
+    return Contour(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.contour_index), values,
+                   bool(msg.valid) and values.shape == (layout.N_CONTOUR,), msg.detail,
+                   float(msg.frame_age_s))
+
+
+def fields_from_msg(msg: Any) -> Fields:
+    data = np.asarray(msg.data, dtype=np.float32)
+    if (msg.rows, msg.cols) != (layout.N_ROWS, layout.N_COLS) or data.size != np.prod(
+            layout.STATE_SHAPE):
+        raise ValueError(f"fields of {msg.rows} x {msg.cols} with {data.size} values, expected "
+                         f"{layout.STATE_SHAPE}")
+    return Fields(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
+                  Source(int(msg.source)), msg.model_id, data.reshape(layout.STATE_SHAPE),
+                  float(msg.inference_time_ms))
+
+
+def command_from_msg(msg: Any) -> Command:
+    return Command(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
+                   float(msg.wait_time_s), tuple(float(w) for w in msg.planned_wait_times_s),
+                   float(msg.predicted_cost), float(msg.predicted_violations),
+                   float(msg.predicted_wait_cost), float(msg.predicted_max_grain_size_um),
+                   float(msg.solve_time_ms), msg.optimizer, msg.model_id, bool(msg.fallback),
+                   msg.detail, key_id=msg.key_id, sequence=int(msg.sequence),
+                   signature=bytes(msg.signature))
+
+
+__all__ = ["NS", "command_from_msg", "contour_from_msg", "event_from_msg", "fields_from_msg",
+           "stamp_ns"]
