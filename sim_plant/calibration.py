@@ -87,8 +87,10 @@ def after_first_wait(plant: Plant, strategy: Strategy = CASE_2) -> PlantState:
 
 def _branches(plant: Plant, prefix: PlantState, strategy: Strategy,
               pairs: Iterable[tuple[float, float]]) -> dict[tuple[float, float], PlantState]:
-    """Finish the cycle for each (wt2, wt3) from a state after wait 1; strokes 2 and 3 are
-    computed once per distinct prefix."""
+    """Finish the cycle for each (wt2, wt3) from a state after wait 1.
+
+    Strokes 2 and 3 are computed once per distinct prefix.
+    """
     up2, up3 = strategy.upsetting_times_s[1], strategy.upsetting_times_s[2]
     after_stroke_2 = prefix.copy()
     plant.stroke(after_stroke_2, up2)
@@ -170,8 +172,13 @@ def restore_grid(plant: Plant, spec: PartSpec, waits_s: Sequence[float] | FloatA
 
 def paper_cases(plant: Plant, spec: PartSpec,
                 restore_pairs: Iterable[tuple[float, float]] = ()) -> dict[str, CaseOutcome]:
-    """Cases 1 and 2 (keys "case_1", "case_2") and case 3 at the given (wt2, wt3) pairs
-    (keys "case_3_<wt2>_<wt3>"), case 3 sharing case 2's prefix up to wait 1."""
+    """Judge the paper's cases 1 and 2, and case 3 at the given (wt2, wt3) pairs.
+
+    Case 3 shares case 2's prefix up to wait 1.
+
+    Returns:
+        The outcomes under the keys "case_1", "case_2" and "case_3_<wt2>_<wt3>".
+    """
     out = {"case_1": plant_outcome(plant, CASE_1, spec)}
     prefix = after_first_wait(plant, CASE_2)
     pairs = [(float(CASE_2.wait_times_s[1]), float(CASE_2.wait_times_s[2]))]
@@ -190,7 +197,7 @@ def plant_outcome(plant: Plant, strategy: Strategy, spec: PartSpec) -> CaseOutco
 
 
 def random_strategies(n: int, seed: int = 0) -> list[Strategy]:
-    """n strategies drawn uniformly from the paper's Table 1 ranges."""
+    """Draw ``n`` strategies uniformly from the paper's Table 1 ranges (seeded)."""
     rng = np.random.default_rng(seed)
 
     def draw(r: layout.ParameterRange, size: int | None = None) -> FloatArray:

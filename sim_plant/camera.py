@@ -290,8 +290,11 @@ def _zbuffer(
 
 
 def _die_mask(s: CameraSettings) -> npt.NDArray[np.bool_]:
-    """Pixels whose ray meets the lower die block (top face z = 0 or front face y = -hw);
-    the part, drawn over them, hides the die where it stands in front."""
+    """Mask of the pixels whose ray meets the lower die block.
+
+    A ray meets it on its top face z = 0 or on its front face y = -hw; the part, drawn over
+    these pixels, hides the die where it stands in front.
+    """
     el = np.deg2rad(s.elevation_deg)
     ce, se = np.cos(el), np.sin(el)
     cols = np.arange(s.width_px)
@@ -377,9 +380,11 @@ class IRCamera:
         billet_radius_mm: float = BILLET_DIAMETER_MM / 2.0,
         billet_height_mm: float = BILLET_HEIGHT_MM,
     ) -> ImageArray:
-        """One frame of a (6, 21, 11) state, from its 32 contour nodes: coarse, and after
-        strokes 2 and 3 some of those nodes lie folded onto the die faces; a plant renders its
-        own surface with ``render_plant``."""
+        """One frame of a (6, 21, 11) state, from its 32 contour nodes.
+
+        The profile is coarse, and after strokes 2 and 3 some of those nodes lie folded onto
+        the die faces; a plant renders its own surface with ``render_plant``.
+        """
         return self.render(*contour_profile_from_state(state, billet_radius_mm,
                                                        billet_height_mm))
 

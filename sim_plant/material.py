@@ -90,13 +90,15 @@ class ThermalProperties:
     friction_heat_to_workpiece: float = 0.5  # [A] even split: billet and die of similar effusivity
 
     def density(self, temperature_c: FloatArray) -> FloatArray:
+        """Density rho (kg/m3), linear in the temperature (°C)."""
         return self.rho0_kg_m3 + self.rho_slope * temperature_c
 
     def heat_capacity(self, temperature_c: FloatArray) -> FloatArray:
+        """Specific heat capacity cp (J/(kg K)), linear in the temperature (°C)."""
         return self.cp0_j_kg_k + self.cp_slope * temperature_c
 
     def volumetric_heat_capacity(self, temperature_c: FloatArray) -> FloatArray:
-        """rho cp in J/(m3 K)."""
+        """Volumetric heat capacity rho cp (J/(m3 K)) at the temperature (°C)."""
         return self.density(temperature_c) * self.heat_capacity(temperature_c)
 
 
@@ -215,6 +217,7 @@ DEFAULT_MATERIAL = Material()
 
 
 def celsius_to_kelvin(temperature_c: FloatArray | float) -> FloatArray | float:
+    """Convert a temperature from °C to K."""
     return temperature_c + KELVIN_OFFSET
 
 

@@ -183,6 +183,7 @@ class StrokeResult:
 
     @property
     def die_force_n(self) -> FloatArray:
+        """Upper-die force (N) of every increment, in order."""
         return np.array([inc.die_force_n for inc in self.increments])
 
 
@@ -458,9 +459,12 @@ class StrokeSolver:
                      k_rank1=k_rank1, k_edge=k_edge)
 
     def _band(self, ev: _Eval, fric: _Friction, newton: bool) -> FloatArray:
-        """Assemble the Newton tangent, or the secant (direct-iteration) matrix without the
-        rank-one softening along the strain-rate direction: both symmetric, the second
-        positive definite whatever the flow law."""
+        """Assemble the Newton tangent or the secant matrix in banded storage.
+
+        The secant (direct-iteration) matrix is the tangent without the rank-one softening
+        along the strain-rate direction: both are symmetric, the second positive definite
+        whatever the flow law.
+        """
         assert ev.k_secant is not None and ev.k_rank1 is not None
         k_el = ev.k_secant + ev.k_rank1 if newton else ev.k_secant
         band: FloatArray = np.bincount(
@@ -476,8 +480,11 @@ class StrokeSolver:
 
     def _solve(self, band: FloatArray, rhs: FloatArray, touches: npt.NDArray[np.bool_],
                fixed: npt.NDArray[np.bool_]) -> FloatArray | None:
-        """Banded Cholesky solve with the fixed dofs eliminated (rows and columns replaced by
-        identity); None if the matrix is not positive definite."""
+        """Solve the banded system by Cholesky with the fixed dofs eliminated.
+
+        The rows and columns of the fixed dofs are replaced by identity. Returns None if the
+        matrix is not positive definite.
+        """
         ab = np.where(touches, 0.0, band)
         ab[0, fixed] = float(np.mean(band[0, ~fixed]))
         chol, info = scipy.linalg.lapack.dpbtrf(ab, lower=1)
@@ -552,12 +559,23 @@ class StrokeSolver:
 
         Args:
             coords_m: node coordinates (n_nodes, 2) at the start of the increment.
-            temperature_gp_c, strain_gp, grain_gp_um: state at the 2 x 2 Gauss points
-                (n_el, 4) or broadcastable; the flow stress takes the strain at the start of
-                the increment (explicit in strain, implicit in strain rate).
+            temperature_gp_c: temperature (°C) at the 2 x 2 Gauss points, (n_el, 4) or
+                broadcastable.
+            strain_gp: equivalent strain at the Gauss points, same shape; the flow stress
+                takes the strain at the start of the increment (explicit in strain, implicit
+                in strain rate).
+            grain_gp_um: grain size (µm) at the Gauss points, same shape.
             dt_s: increment duration.
             die_top_z_m: upper die plane at the start of the increment (lower die at z = 0).
             die_speed_m_s: downward speed of the upper die.
+
+        Returns:
+            The increment: end coordinates, mid-increment fields, contact, powers and forces.
+
+        Raises:
+            ValueError: a non-positive increment, die speed or die height, or a flow law that
+                gives a non-positive or non-finite stress.
+            MechanicsConvergenceError: the Newton iteration did not converge.
         """
         if dt_s <= 0.0 or die_speed_m_s <= 0.0 or die_top_z_m <= 0.0:
             raise ValueError("dt, die speed and die height must be positive")

@@ -95,21 +95,26 @@ class Mesh:
 
     @property
     def nr(self) -> int:
+        """Number of elements in the radial direction."""
         return (N_COLS - 1) * self.refine
 
     @property
     def nz(self) -> int:
+        """Number of elements in the axial direction."""
         return (N_ROWS - 1) * self.refine
 
     @property
     def n_nodes(self) -> int:
+        """Number of nodes, (nr + 1) (nz + 1)."""
         return (self.nr + 1) * (self.nz + 1)
 
     @property
     def n_elements(self) -> int:
+        """Number of elements, nr nz."""
         return self.nr * self.nz
 
     def node_id(self, row: IntArray | int, col: IntArray | int) -> IntArray | int:
+        """Node id of the node (or array of nodes) at ``row`` (z index) and ``col`` (r index)."""
         return row * (self.nr + 1) + col
 
     @property
@@ -120,8 +125,15 @@ class Mesh:
         return np.asarray(self.node_id(rows[:, None], cols[None, :]), dtype=np.intp)
 
     def boundary_nodes(self, side: str) -> IntArray:
-        """Node ids along 'bottom', 'top' (both ordered axis to outside), 'outer' (bottom to top)
-        or 'axis'."""
+        """Return the node ids along one side of the half-section.
+
+        Args:
+            side: 'bottom' or 'top' (both ordered axis to outside), 'outer' (bottom to top) or
+                'axis'.
+
+        Raises:
+            ValueError: an unknown side.
+        """
         rows = np.arange(self.nz + 1)
         cols = np.arange(self.nr + 1)
         if side == "bottom":

@@ -93,6 +93,7 @@ class MicrostructureState:
 
     @property
     def n_points(self) -> int:
+        """Number of material points the state holds."""
         return int(self.grain_size_um.size)
 
     @property

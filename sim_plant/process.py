@@ -77,8 +77,11 @@ class Strategy:
                 raise ValueError(f"{rng.name} = {value} outside [{rng.low}, {rng.high}]")
 
     def rows(self) -> FloatArray:
-        """(3, 3) strategy rows of the soft sensor: (upsetting time, wait time, transport time
-        for stroke 1 else 0) per stroke."""
+        """Return the (3, 3) strategy rows of the soft sensor.
+
+        One row per stroke: (upsetting time, wait time, transport time for stroke 1 else 0),
+        in seconds.
+        """
         out = np.zeros((layout.N_STROKES, 3))
         out[:, 0] = self.upsetting_times_s
         out[:, 1] = self.wait_times_s
@@ -86,6 +89,7 @@ class Strategy:
         return out
 
     def with_waits(self, wait_times_s: tuple[float, float, float]) -> Strategy:
+        """Return a copy with the three wait times (s) replaced (what the controller chooses)."""
         return Strategy(self.oven_temperature_c, self.transport_time_s, self.upsetting_times_s,
                         wait_times_s)
 
@@ -132,6 +136,12 @@ class CycleResult:
     coords_m: FloatArray | None = None  # final node coordinates of the internal mesh
 
     def summary(self) -> dict[str, Any]:
+        """JSON-ready digest: the strategy, final temperature and grain size ranges, forces.
+
+        Returns:
+            ``strategy`` (the parameters), ``final_temperature_c`` and ``final_grain_size_um``
+            ([min, max] over the nodes of y3), ``die_force_kn`` (per stroke) and ``timings_s``.
+        """
         final = self.states[-1]
         return {
             "strategy": asdict(self.strategy),
@@ -144,8 +154,11 @@ class CycleResult:
 
 @dataclass
 class PlantState:
-    """The workpiece in the middle of its cycle: everything needed to go on (or to branch: a
-    ``copy`` continued with other waits gives the same bits as a fresh run)."""
+    """The workpiece in the middle of its cycle: everything needed to go on.
+
+    It also lets a cycle branch: a ``copy`` continued with other waits gives the same bits as a
+    fresh run.
+    """
 
     coords: FloatArray
     temperature_c: FloatArray
@@ -165,6 +178,7 @@ class PlantState:
     and the heat the thermal model received as volumetric and surface sources."""
 
     def copy(self) -> PlantState:
+        """An independent deep copy, to branch the cycle (the plant updates states in place)."""
         return PlantState(
             coords=self.coords.copy(), temperature_c=self.temperature_c.copy(),
             micro=self.micro.copy(), strain_gp=self.strain_gp.copy(),
@@ -209,8 +223,12 @@ class Plant:
         return np.asarray(self._edge_order[pos], dtype=np.intp)
 
     def _stroke_bc(self, inc: IncrementResult) -> tuple[BoundaryConditions, FloatArray]:
-        """Die contact of an increment (faces plus folded lateral edges) and the workpiece's
-        share of the friction heat per exterior edge."""
+        """Return the thermal boundary data of one increment of a stroke.
+
+        Returns:
+            The die contact (faces plus folded lateral edges) and the workpiece's share of the
+            friction heat per exterior edge (W/m2).
+        """
         props = self.material.thermal
         lower = self._edge_index(inc.contact.lower_edges)
         upper = self._edge_index(inc.contact.upper_edges)
@@ -225,9 +243,12 @@ class Plant:
         return bc, flux
 
     def _nodal(self, coords: FloatArray, values_gp: FloatArray) -> FloatArray:
-        """Nodal recovery from the Gauss points, limited to the range of the Gauss values of
-        the elements around each node: the bilinear extrapolation to boundary nodes must not
-        invent grain sizes or fractions that no material point has (e.g. below d_min)."""
+        """Recover nodal values from the Gauss points, within the range of their neighbours.
+
+        Each node is limited to the range of the Gauss values of the elements around it: the
+        bilinear extrapolation to boundary nodes must not invent grain sizes or fractions that
+        no material point has (e.g. below d_min).
+        """
         gp = values_gp.reshape(self.mesh.n_elements, N_GP)
         nodal = gauss_to_nodes(self.mesh, coords, gp)
         idx = self.mesh.elements.ravel()
@@ -272,14 +293,26 @@ class Plant:
             return self._start(oven_temperature_c, transport_time_s)
 
     def stroke(self, state: PlantState, upsetting_time_s: float) -> None:
-        """Stroke k = state.strokes_done + 1 (in place): coupled mechanics and heat increments,
-        then the microstructure sees the stroke's strain."""
+        """Run stroke k = state.strokes_done + 1, updating ``state`` in place.
+
+        The stroke is a series of coupled mechanics and heat increments; then the
+        microstructure sees the stroke's strain.
+
+        Raises:
+            ValueError: a stroke out of order, or an upsetting time (s) that is not positive.
+        """
         with _BLAS.limit(limits=1, user_api="blas"):
             self._stroke(state, upsetting_time_s)
 
     def wait(self, state: PlantState, wait_time_s: float) -> None:
-        """Wait k (in place): the billet rests on the lower die; s_k and y_k are recorded, and
-        after wait 3 the part is quenched (microstructure frozen)."""
+        """Run wait k, updating ``state`` in place: the billet rests on the lower die.
+
+        The contour s_k and the state y_k are recorded at its end, and after wait 3 the part is
+        quenched (microstructure frozen).
+
+        Raises:
+            ValueError: a wait out of order, or a wait time (s) that is negative or not finite.
+        """
         with _BLAS.limit(limits=1, user_api="blas"):
             self._wait(state, wait_time_s)
 
@@ -358,6 +391,11 @@ class Plant:
         state.timings_s[f"wait_{k + 1}"] = time.perf_counter() - clock
 
     def finish(self, state: PlantState, strategy: Strategy) -> CycleResult:
+        """Collect a completed cycle's records into a ``CycleResult``.
+
+        Raises:
+            ValueError: the cycle has not done its three waits.
+        """
         if state.waits_done != layout.N_STROKES:
             raise ValueError(f"cycle incomplete: {state.waits_done} of 3 waits done")
         timings = dict(state.timings_s)

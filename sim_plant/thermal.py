@@ -107,9 +107,12 @@ def friction_flux_w_m2(
 
 
 class _Capacity:
-    """rho cp (J/m3K) and H (J/m3): closed-form cubic H when rho cp is a quadratic in T (the
-    preset: linear rho and cp; 3x faster than quadrature), else Gauss-Legendre. ``capacity`` is
-    dH/dT (exactly for the quadratic; else rho cp itself, which only Newton's rate sees)."""
+    """Volumetric heat capacity rho cp (J/m3K) and enthalpy H (J/m3) of the material.
+
+    H is a closed-form cubic when rho cp is a quadratic in T (the preset: linear rho and cp; 3x
+    faster than quadrature), else Gauss-Legendre. ``capacity`` is dH/dT (exactly for the
+    quadratic; else rho cp itself, which only Newton's rate sees).
+    """
 
     def __init__(self, props: ThermalProperties) -> None:
         self.props = props
@@ -140,9 +143,12 @@ class _Capacity:
 
 
 def exterior_edges(mesh: Mesh) -> IntArray:
-    """Exterior edges except the axis, (n_e, 2): bottom (axis to outside), outer (bottom to top),
-    top (axis to outside). The list depends on topology only, so it is valid on every
-    deformed configuration of the Lagrangian mesh."""
+    """Return the exterior edges except the axis, (n_e, 2).
+
+    Order: bottom (axis to outside), outer (bottom to top), top (axis to outside). The list
+    depends on topology only, so it is valid on every deformed configuration of the Lagrangian
+    mesh.
+    """
     return np.concatenate([mesh.boundary_edges(s) for s in _SIDES]).astype(np.intp)
 
 
@@ -189,8 +195,16 @@ class BoundaryConditions:
     def with_contact(
         self, edge_mask: BoolArray | IntArray, h_w_m2_k: float, die_c: float
     ) -> BoundaryConditions:
-        """Copy with the selected edges (bool mask or indices) in die contact: h to the die
-        temperature, no radiation. Use it for lateral edges that fold onto a die."""
+        """Return a copy with the selected edges in die contact.
+
+        Contact edges exchange heat with coefficient h to the die temperature and do not
+        radiate. Use it for lateral edges that fold onto a die.
+
+        Args:
+            edge_mask: the edges in contact, a bool mask or indices into ``edges``.
+            h_w_m2_k: contact heat transfer coefficient (W/m2K).
+            die_c: die temperature (°C).
+        """
         h = self.h_w_m2_k.copy()
         sink = self.sink_c.copy()
         em = self.emissivity.copy()
@@ -223,8 +237,11 @@ def resting_on_lower_die(mesh: Mesh, props: ThermalProperties) -> BoundaryCondit
 
 
 def forging_contact(mesh: Mesh, props: ThermalProperties) -> BoundaryConditions:
-    """Strokes: bottom and top edges in contact (h_contact_forging to T_die), lateral free.
-    Mark lateral edges that fold onto a die with ``with_contact`` (see ``edges_on_plane``)."""
+    """Boundary data of a stroke: bottom and top edges in contact, lateral edges free.
+
+    The contact edges exchange heat with h_contact_forging to T_die. Mark lateral edges that
+    fold onto a die with ``with_contact`` (see ``edges_on_plane``).
+    """
     bc = free_in_air(mesh, props)
     sides = exterior_edge_sides(mesh)
     mask = np.zeros(len(bc.edges), dtype=bool)
@@ -433,13 +450,18 @@ class ThermalSolver:
         return self._geometry(coords).nodal_volume
 
     def gauss_temperature(self, temperature_c: FloatArray) -> FloatArray:
-        """Temperature interpolated to the 2x2 Gauss points, (n_el, 4) (same order as
-        ``mesh.quadrature(..., GAUSS_2X2)``)."""
+        """Interpolate the nodal temperature to the 2x2 Gauss points.
+
+        Returns:
+            (n_el, 4), in the order of ``mesh.quadrature(..., GAUSS_2X2)``.
+        """
         return np.asarray(temperature_c)[self._elements] @ self._geom.n_gp.T
 
     def enthalpy_j(self, temperature_c: FloatArray, coords: FloatArray | None = None) -> float:
-        """Total stored enthalpy sum_a V_a H(T_a) relative to 0 C (J), consistent with the
-        lumped capacity of ``step`` on the same configuration."""
+        """Total stored enthalpy sum_a V_a H(T_a) relative to 0 C (J).
+
+        It is consistent with the lumped capacity of ``step`` on the same configuration.
+        """
         geom = self._geometry(coords)
         t = np.asarray(temperature_c, dtype=np.float64)
         return float(geom.nodal_volume @ self._cap.enthalpy(t))
@@ -567,15 +589,35 @@ class ThermalSolver:
         target_change_k: float = 80.0,
         record: Literal["none", "nodes", "gauss"] = "none",
     ) -> IntervalResult:
-        """Integrate a wait (fixed mesh and boundary conditions, cached matrices) with a
-        growing step.
+        """Integrate a wait with a growing step.
 
+        The mesh and the boundary conditions stay fixed, so the matrices are cached.
         Schedule: dt starts at dt_initial_s (steep gradients right after a stroke or a contact
         change) and grows by ``growth`` per step, limited so that the largest nodal change per
         step stays near ``target_change_k`` and dt <= dt_max_s; the last steps are split so the
         interval ends exactly at duration_s without a tiny remainder. With ``record`` the
         (dt, T) of every sub-step is kept (T at its end, nodes or 2x2 Gauss points): the thermal
         history the microstructure laws integrate along.
+
+        Args:
+            temperature_c: nodal temperature at the start (n_nodes,).
+            duration_s: length of the interval (s), >= 0.
+            bc: boundary data (per edge), as in ``step``.
+            coords: configuration of the interval; None keeps the one assembled last.
+            volumetric_w_m3: power density at the Gauss points, as in ``step``.
+            surface_flux_w_m2: flux into the body per edge, as in ``step``.
+            scheme: time scheme of every sub-step, as in ``step``.
+            dt_initial_s: first sub-step (s).
+            dt_max_s: largest sub-step (s).
+            growth: factor by which the sub-step grows from one step to the next.
+            target_change_k: largest nodal temperature change per sub-step aimed at (K).
+            record: keep the history at the nodes, at the Gauss points, or not at all.
+
+        Returns:
+            The end temperature, the recorded history and the time-integrated heat flows.
+
+        Raises:
+            ValueError: a negative duration, or a temperature of the wrong shape.
         """
         if duration_s < 0.0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s}")
