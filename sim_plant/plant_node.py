@@ -34,7 +34,6 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
-from deepforge_ros.control.closed_loop import SUITES, Scenario
 from deepforge_ros.graph import auth, topics
 from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Phase, Source
 from deepforge_ros.graph.press import (
@@ -57,6 +56,7 @@ from deepforge_ros.nodes.common import (
     run_node,
     usage,
 )
+from sim_plant.scenarios import SUITES, Scenario
 
 NS = 1_000_000_000
 SCENARIOS = (*SUITES, "custom")
