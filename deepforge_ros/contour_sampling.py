@@ -24,8 +24,10 @@ IntArray = npt.NDArray[np.intp]
 
 def _first_crossing(key: FloatArray, targets: FloatArray, start: IntArray,
                     stop: IntArray) -> FloatArray:
-    """Fractional polyline index where ``key`` first rises to each target, walking along each
-    row from ``start`` to ``stop`` (inclusive). Batched: key (B, n), targets (B, m).
+    """Fractional polyline index where ``key`` first rises to each target.
+
+    Each row is walked from ``start`` to ``stop`` (inclusive). Batched: key (B, n),
+    targets (B, m).
 
     ``key`` need not be monotone: the crossing taken is the first segment that reaches the
     target from below, so an outline that doubles back is sampled where it first gets there.
@@ -46,8 +48,7 @@ def _first_crossing(key: FloatArray, targets: FloatArray, start: IntArray,
 def contour_sample_indices(
     r: npt.ArrayLike, z: npt.ArrayLike, plane_tolerance: float = 1e-6
 ) -> FloatArray:
-    """Where the 32 contour points lie on an axisymmetric outline: fractional indices (32,),
-    or (B, 32) for a batch of outlines (B, n).
+    """Locate the 32 contour points on an axisymmetric outline.
 
     The outline (r, z) is the generating curve from the bottom-outer corner up the lateral side
     and across the top face to the axis, in any length unit. The camera sees the lateral surface
@@ -64,7 +65,19 @@ def contour_sample_indices(
 
     Both sides apply this one rule: the extractor to the outline it measures, the plant to the
     true surface (the observable contour), the controller to predicted states.
-    ``plane_tolerance`` is relative to the height.
+
+    Args:
+        r: radii of the outline's points, (n,) or (B, n) for a batch of outlines.
+        z: heights of the outline's points, the same shape.
+        plane_tolerance: how close to a die plane a point counts as on it, relative to the
+            height.
+
+    Returns:
+        Fractional indices into the outline, (32,), or (B, 32) for a batch.
+
+    Raises:
+        ValueError: r and z of different lengths or fewer than 3 points, NaN or inf in them,
+            or an outline without height.
     """
     rr = np.asarray(r, dtype=np.float64)
     zz = np.asarray(z, dtype=np.float64)
@@ -103,9 +116,16 @@ def contour_sample_indices(
 def resample_contour(
     r: npt.ArrayLike, z: npt.ArrayLike, values: npt.ArrayLike, plane_tolerance: float = 1e-6
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """(r, z, value) at the 32 contour points of an outline (``contour_sample_indices``),
-    ``values`` (e.g. the surface temperature) interpolated linearly along the outline.
-    Batched like ``contour_sample_indices``: (n,) -> (32,), (B, n) -> (B, 32)."""
+    """Sample (r, z, value) at the 32 contour points of an outline.
+
+    The points are those of ``contour_sample_indices``; ``values`` (e.g. the surface
+    temperature) are interpolated linearly along the outline. Batched like
+    ``contour_sample_indices``: (n,) -> (32,), (B, n) -> (B, 32).
+
+    Raises:
+        ValueError: an invalid outline (as in ``contour_sample_indices``), or ``values`` that
+            do not have the outline's shape.
+    """
     u = contour_sample_indices(r, z, plane_tolerance)
     rr = np.asarray(r, dtype=np.float64)
     v = np.asarray(values, dtype=np.float64)
@@ -128,9 +148,15 @@ def resample_contour(
 def outline_of_states(
     states: npt.ArrayLike, billet_radius_mm: float, billet_height_mm: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The surface outline (r_mm, z_mm, temperature_c), each (B, 31), of (B, 6, 21, 11) states
-    on the 21 x 11 node grid (initial uniform grid plus the displacement channels): the outer
-    column bottom to top, then the top row from the rim to the axis (corner once)."""
+    """The surface outline (r_mm, z_mm, temperature_c), each (B, 31), of (B, 6, 21, 11) states.
+
+    The nodes lie on the 21 x 11 grid (initial uniform grid plus the displacement channels);
+    the outline runs up the outer column bottom to top, then along the top row from the rim to
+    the axis (corner once).
+
+    Raises:
+        ValueError: ``states`` are not (B, 6, 21, 11).
+    """
     x = np.asarray(states, dtype=np.float64)
     if x.ndim != 4 or x.shape[1:] != (6, N_ROWS, N_COLS):
         raise ValueError(f"states must have shape (B, 6, {N_ROWS}, {N_COLS}), got {x.shape}")
@@ -154,8 +180,11 @@ STATE_PLANE_TOLERANCE = 2e-3
 def observable_contours_of_states(
     states: npt.ArrayLike, billet_radius_mm: float, billet_height_mm: float
 ) -> FloatArray:
-    """(B, 32) contours a camera would see on (B, 6, 21, 11) states: the controller's rollouts
-    feed these into the next prediction, as the soft sensor is trained on observed contours."""
+    """(B, 32) contours a camera would see on (B, 6, 21, 11) states.
+
+    The controller's rollouts feed these into the next prediction, as the soft sensor is
+    trained on observed contours.
+    """
     return resample_contour(*outline_of_states(states, billet_radius_mm, billet_height_mm),
                             plane_tolerance=STATE_PLANE_TOLERANCE)[2]
 

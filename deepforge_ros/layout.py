@@ -57,6 +57,7 @@ class ParameterRange:
     high: float
 
     def contains(self, value: float) -> bool:
+        """Whether ``value`` is finite and within [low, high]."""
         return bool(np.isfinite(value)) and self.low <= value <= self.high
 
 

@@ -57,8 +57,10 @@ def node_axes(ax: Axes, xlabel: bool = True, ylabel: bool = True, fontsize: floa
 
 
 def outline_field_a(ax: Axes, spec: PartSpec, color: str = "black") -> None:
-    """Field A's node block dashed on an image of a (21, 11) field (row 0 at the bottom), over a
-    white underlay so that it shows on every colour."""
+    """Draw field A's node block dashed on an image of a (21, 11) field (row 0 at the bottom).
+
+    The dashes lie over a white underlay so that they show on every colour.
+    """
     (r0, r1), (c0, c1) = spec.rows, spec.cols
     box = (c0 - 0.5, r0 - 0.5), c1 - c0 + 1, r1 - r0 + 1
     under = "white" if color != "white" else "black"
@@ -120,9 +122,15 @@ def legend_handles(spec: PartSpec, violations: bool = True) -> list[Line2D]:
 def draw_fields(axes: Sequence[Axes], state: npt.NDArray[np.floating], spec: PartSpec | None,
                 titles: Sequence[str] = TITLES, labels: bool = True,
                 grain_scale: bool = True) -> list[Colorbar]:
-    """Six fields into six axes, each with its colour bar (units); the grain size on the shared
-    grain scale with field A, the limit and violating nodes when ``spec`` is given (and
-    ``grain_scale``: an error field is no grain size)."""
+    """Draw six fields into six axes, each with its colour bar (units).
+
+    When ``spec`` is given, field A is outlined on every field, and the grain size is drawn on
+    the shared grain scale with the limit and the violating nodes (unless ``grain_scale`` is
+    False: an error field is no grain size).
+
+    Returns:
+        The six colour bars.
+    """
     bars = []
     fig = axes[0].figure
     assert isinstance(fig, Figure)
@@ -151,8 +159,11 @@ CONTOUR_SEGMENTS = (
 
 def plot_cycle(path: Path | str | None, final_state: npt.NDArray[np.floating],
                contours_c: npt.NDArray[np.floating], spec: PartSpec, title: str) -> Figure:
-    """The six final fields (field A dashed, violating nodes marked) and the contour history
-    s0..s3; saved to ``path`` when given, returned either way."""
+    """Plot the six final fields and the contour history s0..s3 of one cycle.
+
+    Field A is dashed and its violating nodes are marked. The figure is saved to ``path`` when
+    given and returned either way.
+    """
     fig = Figure(figsize=(14, 8.2), layout="constrained")
     grid = fig.add_gridspec(2, 4, width_ratios=(1, 1, 1, 1.1))
     axes = [fig.add_subplot(grid[i // 3, i % 3]) for i in range(6)]

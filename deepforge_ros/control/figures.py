@@ -1,7 +1,9 @@
-"""Closed-loop figure in the manner of the paper's Fig. 12: per scenario (rows), the final
-grain-size field of each controller (columns: the nominal recipe blind to the disturbance, the
-MPC on the soft sensor, the oracle on the plant), each judged on the plant, on the one fixed
-grain scale, with field A dashed and its violating nodes marked."""
+"""Closed-loop figure in the manner of the paper's Fig. 12.
+
+Per scenario (rows), the final grain-size field of each controller (columns: the nominal recipe
+blind to the disturbance, the MPC on the soft sensor, the oracle on the plant), each judged on
+the plant, on the one fixed grain scale, with field A dashed and its violating nodes marked.
+"""
 
 from __future__ import annotations
 
@@ -27,8 +29,9 @@ def _scenario_label(scenario: Any) -> str:
 
 def plot_corrections(path: Path | str | None, report: dict[str, Any], spec: PartSpec,
                      max_rows: int = 4) -> Figure:
-    """The first ``max_rows`` scenarios of a suite report (``run_suite``'s ``_results``) under
-    every controller it holds; saved to ``path`` when given.
+    """Plot the first ``max_rows`` scenarios of a suite report under every controller it holds.
+
+    The report is ``run_suite``'s ``_results``; the figure is saved to ``path`` when given.
 
     Returns:
         The ``matplotlib.figure.Figure``.

@@ -78,44 +78,63 @@ class Predictor(Protocol):
     """What the controller needs of a soft sensor (``deepforge_ros.model.SoftSensor``)."""
 
     def predict(self, contours_c: npt.ArrayLike, strategy_rows: npt.ArrayLike
-                ) -> npt.NDArray[np.float32]: ...
+                ) -> npt.NDArray[np.float32]:
+        """Predict (B, 6, 21, 11) states from (B, 3, 32) contours (C) and (B, 3, 3) rows (s)."""
+        ...
 
 
 @runtime_checkable
 class FactorizedPredictor(Protocol):
-    """A predictor in three stages (``SoftSensor.encode`` / ``hidden`` / ``outputs``):
+    """A predictor in three stages (``SoftSensor.encode`` / ``hidden`` / ``outputs``).
+
     ``outputs(hidden(encode(c), r, index), outputs, samples)`` equals
     ``predict(c[index], r)[samples]`` restricted to the flat ``outputs`` (all when None), up to
-    float rounding. Encodings and hidden states are opaque here."""
+    float rounding. Encodings and hidden states are opaque here.
+    """
 
-    def encode(self, contours_c: npt.ArrayLike) -> Any: ...
+    def encode(self, contours_c: npt.ArrayLike) -> Any:
+        """Encode (P, 3, 32) contour windows: the part of a prediction that needs no rows."""
+        ...
 
     def hidden(self, encoding: Any, strategy_rows: npt.ArrayLike,
-               contour_index: npt.ArrayLike) -> Any: ...
+               contour_index: npt.ArrayLike) -> Any:
+        """Run M samples up to the output layer.
+
+        Sample i takes the strategy rows ``strategy_rows[i]`` ((M, 3, 3) in all) and the
+        encoded contour window ``contour_index[i]``.
+        """
+        ...
 
     def outputs(self, hidden: Any, outputs: npt.ArrayLike | None = None,
-                samples: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]: ...
+                samples: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]:
+        """Compute the flat ``outputs`` (all when None) of the ``samples`` (all when None)."""
+        ...
 
 
 class PredictOnly:
-    """``FactorizedPredictor`` for a predictor with ``predict`` only: the encoding and the hidden
-    state are the inputs themselves, ``outputs`` predicts the samples in full (the same results,
-    no savings)."""
+    """``FactorizedPredictor`` for a predictor with ``predict`` only.
+
+    The encoding and the hidden state are the inputs themselves, and ``outputs`` predicts the
+    samples in full: the same results, no savings.
+    """
 
     def __init__(self, predictor: Predictor) -> None:
         self.predictor = predictor
 
     def encode(self, contours_c: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Return the contour windows themselves, as float32."""
         return np.asarray(contours_c, dtype=np.float32)
 
     def hidden(self, encoding: npt.NDArray[np.float32], strategy_rows: npt.ArrayLike,
                contour_index: npt.ArrayLike
                ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Pair each sample's contour window (``encoding[contour_index]``) with its rows."""
         return encoding[np.asarray(contour_index)], np.asarray(strategy_rows, dtype=np.float32)
 
     def outputs(self, hidden: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]],
                 outputs: npt.ArrayLike | None = None, samples: npt.ArrayLike | None = None
                 ) -> npt.NDArray[np.float32]:
+        """Predict the samples in full with ``predict``, then keep the flat ``outputs``."""
         contours, rows = hidden
         if samples is not None:
             index = np.asarray(samples, dtype=np.intp).reshape(-1)
@@ -127,14 +146,19 @@ class PredictOnly:
 
 
 def nodal_contour(states: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
-    """Contours of a batch of predicted states (B, 6, 21, 11) -> (B, 32): the temperatures of
-    the contour material nodes (the paper's definition)."""
+    """Contours of a batch of predicted states (B, 6, 21, 11) -> (B, 32).
+
+    The contour is the temperatures of the contour material nodes (the paper's definition).
+    """
     return layout.contour_of(states[:, layout.TEMPERATURE])
 
 
 def observed_contour(states: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
-    """Contours a camera would see on predicted states (B, 6, 21, 11) -> (B, 32): the input the
-    soft sensor is trained on (``deepforge_ros.ir.observable_contours_of_states``)."""
+    """Contours a camera would see on predicted states (B, 6, 21, 11) -> (B, 32).
+
+    This is the input the soft sensor is trained on
+    (``deepforge_ros.ir.observable_contours_of_states``).
+    """
     return observable_contours_of_states(states, layout.BILLET_DIAMETER_MM / 2.0,
                                          layout.BILLET_HEIGHT_MM)
 
@@ -200,6 +224,7 @@ class MPCSettings:
 
     @property
     def limit_um(self) -> float:
+        """The grain-size limit (µm) the plans are held to: limit - margin with ``use_margin``."""
         return self.spec.grain_size_limit_um - (self.spec.safety_margin_um if self.use_margin
                                                 else 0.0)
 
@@ -227,6 +252,7 @@ class History:
 
     @property
     def k(self) -> int:
+        """The decision index k (1..3): one more than the waits already applied."""
         return len(self.waits_done_s) + 1
 
 
@@ -253,9 +279,12 @@ class Plan:
 
     @functools.cached_property
     def predicted_final(self) -> npt.NDArray[np.float32] | None:
-        """(6, 21, 11) predicted y_3 of the plan (None for a fallback plan), computed on first
-        access: a decision itself needs only the grain size in field A, which ``violations``
-        and ``max_grain_size_um`` already hold, so it does not pay for the other outputs."""
+        """(6, 21, 11) predicted y_3 of the plan (None for a fallback plan).
+
+        It is computed on first access: a decision itself needs only the grain size in field
+        A, which ``violations`` and ``max_grain_size_um`` already hold, so it does not pay for
+        the other outputs.
+        """
         return None if self.final_state is None else self.final_state()
 
 
@@ -274,9 +303,11 @@ class WaitTimeMPC:
         self._last_plan: dict[str, Plan] = {}
 
     def _derive(self) -> None:
-        """The flat indices of the grain size in field A in a (6, 21, 11) state and the wait
-        grid, from the current settings (again when ``settings`` is replaced, as
-        the MPC node's reconfiguration does)."""
+        """Derive the wait grid and the flat indices of field A's grain size from the settings.
+
+        The indices point into a (6, 21, 11) state. They are derived again when ``settings`` is
+        replaced, as the MPC node's reconfiguration does.
+        """
         if self._derived_from is self.settings:
             return
         grain = np.zeros(layout.STATE_SHAPE, dtype=bool)
@@ -307,6 +338,12 @@ class WaitTimeMPC:
         return plan
 
     def fallback_plan(self, k: int, reason: str) -> Plan:
+        """The plan of the press's default waits (``fallback_wait_s``) when none can be made.
+
+        Args:
+            k: the decision index (1..3); the plan holds the waits wt_k..wt_3.
+            reason: why no optimized plan could be made, kept in the plan's status.
+        """
         waits = [self.settings.fallback_wait_s] * (N - k + 1)
         return Plan(stroke_index=k, wait_times_s=waits,
                     predicted_contours_c=[], cost=math.nan, violations=math.nan,
@@ -376,10 +413,19 @@ class WaitTimeMPC:
     def _level(self, history: History, j: int, contours_c: npt.NDArray[np.float32],
                waits: FloatArray, parent: npt.NDArray[np.intp],
                outputs: npt.NDArray[np.intp] | None) -> npt.NDArray[np.float32]:
-        """One stroke j of a rollout: P prefixes with their contours s0..s_{j-1} (P, j, 32),
-        M candidates with their waits wt_k..wt_j (M, j - k + 1), candidate i continuing prefix
-        ``parent[i]``. Returns the candidates' predicted y_j (M, 6, 21, 11), or (M, n) of
-        ``outputs``."""
+        """Predict one stroke j of a rollout for M candidates that continue P prefixes.
+
+        Args:
+            history: what is known at the decision.
+            j: the stroke predicted.
+            contours_c: the prefixes' contours s0..s_{j-1}, (P, j, 32).
+            waits: the candidates' waits wt_k..wt_j, (M, j - k + 1).
+            parent: candidate i continues prefix ``parent[i]``, (M,).
+            outputs: flat outputs to compute, or None for the whole state.
+
+        Returns:
+            The candidates' predicted y_j (M, 6, 21, 11), or (M, n) of ``outputs``.
+        """
         pad = np.zeros((len(waits), N - j))
         rows = decision_rows(j, self._rows(history, np.concatenate([waits, pad], axis=1)))
         encoding = self._model.encode(decision_contours(j, contours_c))
@@ -391,8 +437,10 @@ class WaitTimeMPC:
                  ) -> tuple[npt.NDArray[np.float32], list[npt.NDArray[np.floating]]]:
         """Predict y_3 for M candidates (M, n_remaining); one batched call per stroke.
 
-        Returns y_3 (M, 6, 21, 11), or with ``final_outputs`` only those outputs (M, n), and
-        the predicted contours s_k..s_2 that fed the later strokes (M, 32) each."""
+        Returns:
+            y_3 (M, 6, 21, 11), or with ``final_outputs`` only those outputs (M, n), and the
+            predicted contours s_k..s_2 that fed the later strokes, (M, 32) each.
+        """
         k = history.k
         m = len(remaining)
         seq = np.broadcast_to(np.stack(contours), (m, k, layout.N_CONTOUR))
@@ -409,11 +457,15 @@ class WaitTimeMPC:
     def _rollout_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
                       ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.floating],
                                  list[npt.NDArray[np.floating]]]:
-        """All grid combinations, level by level: a prefix is predicted once for all of its
-        continuations, and its contours are encoded once for all of them.
+        """Evaluate all grid combinations, level by level.
 
-        Returns the candidates' waits (M, n), their violations (M,), the index of the best
-        (``_best``), its grain size in field A and its predicted contours s_k..s_2."""
+        A prefix is predicted once for all of its continuations, and its contours are encoded
+        once for all of them.
+
+        Returns:
+            The candidates' waits (M, n), their violations (M,), the index of the best
+            (``_best``), its grain size in field A and its predicted contours s_k..s_2.
+        """
         k = history.k
         grid = self._grid_waits
         g = len(grid)
@@ -444,9 +496,10 @@ class WaitTimeMPC:
     def _bounded_tree(self, history: History, contours: list[npt.NDArray[np.float32]]
                       ) -> tuple[FloatArray, FloatArray, int, npt.NDArray[np.floating],
                                  list[npt.NDArray[np.floating]], int]:
-        """The grid's branch and bound: the same optimum as ``_rollout_tree``, evaluating
-        candidates in batches of rising lower bound (their wait cost) until the next bound
-        exceeds the best cost found.
+        """Search the grid by branch and bound: the same optimum as ``_rollout_tree``.
+
+        Candidates are evaluated in batches of rising lower bound (their wait cost) until the
+        next bound exceeds the best cost found.
 
         The unit of work is a family: one prefix and its g continuations by one more wait, the
         prefix encoded once for all of them (as in ``_rollout_tree``, so that evaluating every
@@ -459,9 +512,11 @@ class WaitTimeMPC:
         far does not beat (when no candidate meets the spec: all); a family's ancestors are
         predicted, family by family, when first needed.
 
-        Returns the candidates' waits (M, n), their violations (M,; NaN where not evaluated),
-        the index of the best, its grain size in field A, its predicted contours s_k..s_2 and
-        the number of network evaluations made."""
+        Returns:
+            The candidates' waits (M, n), their violations (M,; NaN where not evaluated), the
+            index of the best, its grain size in field A, its predicted contours s_k..s_2 and
+            the number of network evaluations made.
+        """
         k = history.k
         grid = self._grid_waits
         g = len(grid)
@@ -480,8 +535,10 @@ class WaitTimeMPC:
                           for lvl in range(n - 1)]
 
         def prefix_contours(lvl: int, prefixes: npt.NDArray[np.intp]) -> npt.NDArray[np.float32]:
-            """(P, k + lvl, 32) contours s0..s_{k+lvl-1} that follow level-(lvl-1) prefixes
-            (lvl 0: the root, whatever ``prefixes`` holds)."""
+            """(P, k + lvl, 32) contours s0..s_{k+lvl-1} that follow level-(lvl-1) prefixes.
+
+            At lvl 0 they are the root's, whatever ``prefixes`` holds.
+            """
             rows = [np.broadcast_to(root, (len(prefixes), k, layout.N_CONTOUR))]
             for up in range(lvl):
                 rows.append(level_contours[up][prefixes // g ** (lvl - 1 - up)][:, None])
@@ -543,8 +600,10 @@ class WaitTimeMPC:
         return float(out) if np.ndim(out) == 0 else out
 
     def _best(self, waits: FloatArray, violations: FloatArray) -> int:
-        """Index of the exact minimum of J; ties to shorter waits: lexicographic on
-        (cost, wt_k, wt_k+1, ...)."""
+        """Index of the exact minimum of J, ties going to the shorter waits.
+
+        The order is lexicographic on (cost, wt_k, wt_k+1, ...).
+        """
         cost = violations + self._wait_cost(waits)
         order = np.lexsort((*(waits[:, j] for j in range(waits.shape[1] - 1, -1, -1)),
                             np.round(cost, 12)))
@@ -556,8 +615,11 @@ class WaitTimeMPC:
 
     def _final_state(self, history: History, contours: list[npt.NDArray[np.floating]],
                      waits: FloatArray) -> Callable[[], npt.NDArray[np.float32]]:
-        """The plan's y_3 in full, to compute when asked: one prediction from its contours
-        s0..s2 (measured, then predicted) and its waits, with the rows as they are now."""
+        """The plan's y_3 in full, as a function to call when it is asked for.
+
+        It is one prediction from the plan's contours s0..s2 (measured, then predicted) and its
+        waits, with the rows as they are now.
+        """
         seq = np.stack([np.asarray(c, dtype=np.float32) for c in contours])[None]
         rows = decision_rows(N, self._rows(history, np.asarray(waits, dtype=np.float64)[None]))
         window = decision_contours(N, seq)
@@ -569,8 +631,19 @@ class WaitTimeMPC:
                    final_state: Callable[[], npt.NDArray[np.float32]],
                    contours: list[npt.NDArray[np.floating]], status: str,
                    evaluations: int, violations: float | None = None) -> Plan:
-        """``grain_a``: the plan's predicted grain sizes in field A; ``violations``: the count
-        the optimizer ranked the plan by (default: counted on ``grain_a``)."""
+        """Build the plan of a decision from the optimizer's choice.
+
+        Args:
+            k: the decision index.
+            waits: the chosen waits wt_k..wt_3.
+            grain_a: the plan's predicted grain sizes in field A.
+            final_state: computes the plan's y_3 in full when asked.
+            contours: the predicted contours s_k..s_2 the plan's predictions were fed.
+            status: what the optimizer did.
+            evaluations: the network evaluations the decision made.
+            violations: the count the optimizer ranked the plan by (default: counted on
+                ``grain_a``).
+        """
         if violations is None:
             violations = float(np.count_nonzero(grain_a > self.settings.limit_um))
         wait_cost = float(self._wait_cost(waits))
@@ -639,7 +712,12 @@ class WaitTimeMPC:
 
 def grid_combinations(settings: MPCSettings, n: int, grid: FloatArray | None = None
                       ) -> FloatArray:
-    """All n-tuples of grid waits (M, n) in itertools.product order (wt_k the slowest digit);
-    ``grid``: ``settings.grid`` already computed."""
+    """All n-tuples of grid waits (M, n), in itertools.product order (wt_k the slowest digit).
+
+    Args:
+        settings: the controller settings whose wait grid is used.
+        n: the number of remaining waits.
+        grid: ``settings.grid`` already computed, to save recomputing it.
+    """
     values = settings.grid if grid is None else grid
     return np.array(list(itertools.product(values, repeat=n)), dtype=np.float64).reshape(-1, n)

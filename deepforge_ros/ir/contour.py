@@ -141,9 +141,12 @@ def extract_contour(
 
 
 def _elevation_update_deg(geo: _Geometry, elevation_deg: float) -> float:
-    """The top ellipse fitted with aspect sin(el) has radius R sin(el) / sin(el_true); the
-    side silhouette gives R itself (independent of el): solve for el_true. NaN where the side
-    silhouette does not show the top face's radius (``_fit_geometry``)."""
+    """One update of the elevation estimate (deg) from a geometry fitted at ``elevation_deg``.
+
+    The top ellipse fitted with aspect sin(el) has radius R sin(el) / sin(el_true); the side
+    silhouette gives R itself (independent of el): solve for el_true. NaN where the side
+    silhouette does not show the top face's radius (``_fit_geometry``).
+    """
     if not np.isfinite(geo.r_top_side):
         return float("nan")
     ratio = np.sin(np.deg2rad(elevation_deg)) * geo.r_top_side / geo.r_top_apex
@@ -155,10 +158,24 @@ def estimate_elevation_deg(
     settings: ContourExtractionSettings | None = None,
     iterations: int = 8,
 ) -> float:
-    """Camera calibration: the elevation angle that makes the top face's ellipse consistent
-    with the side silhouette (flat circular top face assumed). Start from settings. Needs a
-    part whose top face is as wide as the part below it (an undeformed billet, s0); raises
-    ContourExtractionError on a barrel."""
+    """Estimate the camera's elevation angle (deg) from one image: a camera calibration.
+
+    The estimate is the angle that makes the top face's ellipse consistent with the side
+    silhouette (flat circular top face assumed). It needs a part whose top face is as wide as
+    the part below it (an undeformed billet, s0).
+
+    Args:
+        image: one IR frame in °C, float (rows, cols).
+        settings: the camera's extraction settings; their elevation is the starting point.
+        iterations: most fixed-point updates of the angle.
+
+    Returns:
+        The elevation angle in degrees.
+
+    Raises:
+        ContourExtractionError: an invalid image, no part in it, a barrel (its top face
+            narrower than the part below it) or an estimate that diverges.
+    """
     s = settings if settings is not None else ContourExtractionSettings()
     pixels, finite, _ = _validated_image(image, s)
     part, top_row, left_col = _segment(pixels, finite, s)

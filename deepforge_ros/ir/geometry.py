@@ -88,11 +88,14 @@ def _fit_apex(d: FloatArray, y: FloatArray, sin_el: float, frac: float, r_guess:
 
 
 def _spline_pieces(knots: FloatArray) -> FloatArray:
-    """Per knot interval of a cubic B-spline, the 4 basis functions that are non-zero there, as
-    cubics in s = (y - t_mu) / (t_mu+1 - t_mu): (n_intervals, 4 functions, 4 powers); interval
+    """Piecewise cubics of a cubic B-spline's basis, per knot interval.
+
+    Per interval, the 4 basis functions that are non-zero there, as cubics in
+    s = (y - t_mu) / (t_mu+1 - t_mu): (n_intervals, 4 functions, 4 powers); interval
     mu = 3, 4, ... carries functions mu - 3 .. mu. Sampled at 4 interior points of each interval
     (one scipy call for all) and solved for the cubics: exact, and well conditioned for s in
-    [0, 1]. Evaluating these pieces is much cheaper than a BSpline call per residual."""
+    [0, 1]. Evaluating these pieces is much cheaper than a BSpline call per residual.
+    """
     n_coef = knots.size - 4
     mu = np.arange(3, n_coef)
     s = np.array([0.125, 0.375, 0.625, 0.875])
@@ -116,8 +119,11 @@ def _horner_slope(c: FloatArray, s: FloatArray) -> FloatArray:
 
 @dataclass(slots=True)
 class _ModelState:
-    """The silhouette model evaluated at one parameter vector: its residuals and what the normal
-    equations need there (``_SilhouetteModel.evaluate``)."""
+    """The silhouette model evaluated at one parameter vector.
+
+    It holds the residuals and what the normal equations need there
+    (``_SilhouetteModel.evaluate``).
+    """
 
     p: FloatArray
     residuals: FloatArray
@@ -227,16 +233,22 @@ class _SilhouetteModel:
 
     def _radius(self, p: FloatArray, interval: IntArray,
                 s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """R and dR/dY at the slices: the cubics of R and of its slope on every interval
-        (``profile_pieces``), evaluated together."""
+        """R and dR/dY at the slices.
+
+        The cubics of R and of its slope on every interval (``profile_pieces``) are evaluated
+        together.
+        """
         cubics = (self.profile_pieces @ p[2:][self.windows][:, :, None]).reshape(-1, 2, 4)
         both = _horner(cubics[interval], s[:, None])
         return np.maximum(both[:, 0], 1e-6), both[:, 1]
 
     def evaluate(self, p: FloatArray) -> _ModelState:
-        """Residuals at p and what the normal equations need there. Kept for the next call:
-        the solver asks for the normal equations where it last evaluated the residuals (and
-        only there, so the Jacobian's factors wait for ``normal_equations``)."""
+        """Residuals at p and what the normal equations need there.
+
+        The result is kept for the next call: the solver asks for the normal equations where it
+        last evaluated the residuals (and only there, so the Jacobian's factors wait for
+        ``normal_equations``).
+        """
         if self._state is not None and self._state.p.tobytes() == p.tobytes():  # same bits
             return self._state
         yc, interval, s = self._locate(p)
@@ -270,12 +282,16 @@ class _SilhouetteModel:
 
     def _cap(self, yc: FloatArray, radius: FloatArray, se_r2: FloatArray, se_d2: FloatArray,
              side: float) -> tuple[FloatArray, IntArray]:
-        """Silhouette above (side = +1) or below (-1) the columns at offsets d from the axis:
-        the extreme of yc +- sqrt(sin^2 R^2 - sin^2 d^2) over the slices wider than |d| (given
-        sin^2 R^2 and sin^2 d^2). Returns the edge and its slice, -1 where none is that wide.
+        """Silhouette above (side = +1) or below (-1) the columns at offsets d from the axis.
 
-        A slice is dominated, at every column, by any slice above it (for the top; below it
-        for the bottom) that is at least as wide; only the others are searched."""
+        It is the extreme of yc +- sqrt(sin^2 R^2 - sin^2 d^2) over the slices wider than |d|
+        (given sin^2 R^2 and sin^2 d^2). A slice is dominated, at every column, by any slice
+        above it (for the top; below it for the bottom) that is at least as wide; only the
+        others are searched.
+
+        Returns:
+            The edge and its slice, -1 where none is that wide.
+        """
         order = radius if side > 0 else radius[::-1]
         wider_after = np.maximum.accumulate(order[::-1])[-2::-1]  # widest after each slice
         keep = np.empty(order.size, dtype=bool)
@@ -304,7 +320,8 @@ class _SilhouetteModel:
         with t_k = (1 - xi_k, xi_k) and e_i = b_i + a_i slope_k, and a_i basis_k on the 4
         coefficients of slice k. Its products only need the sums over each slice's rows of
         e^2, e a, a^2, e r and a r. The hidden-slope penalty's active rows are
-        sign 10 sin dbasis_k/dY; the smoothness penalty's block is constant."""
+        sign 10 sin dbasis_k/dY; the smoothness penalty's block is constant.
+        """
         st = self.evaluate(p)
         n, se = self.n_coef, self.se
         r = st.residuals

@@ -1,5 +1,8 @@
-"""What one configures for a camera (``ContourExtractionSettings``), what an extraction
-reports (``ContourQuality``) and its error."""
+"""Settings, quality report and error of the contour extraction.
+
+What one configures for a camera (``ContourExtractionSettings``), what an extraction reports
+(``ContourQuality``) and its error (``ContourExtractionError``).
+"""
 
 from __future__ import annotations
 

@@ -26,8 +26,11 @@ _EDGE_INSIDE_SAMPLES = 4  # the last ones of the window: inside, past the blur
 def _validated_image(
     image: object, s: ContourExtractionSettings
 ) -> tuple[npt.NDArray[np.floating], BoolArray | None, int]:
-    """The pixels (float32 or float64, not copied), which of them are finite (None: all) and
-    how many are not. Only the part's window is converted to float64 later (``_window``)."""
+    """Check an image and return its pixels, which of them are finite, and how many are not.
+
+    The pixels are float32 or float64, not copied; the finite mask is None when all are. Only
+    the part's window is converted to float64 later (``_window``).
+    """
     if not isinstance(image, np.ndarray):
         raise ContourExtractionError(f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim != 2:
@@ -54,8 +57,10 @@ def _validated_image(
 
 def _window(pixels: npt.NDArray[np.floating], finite: BoolArray | None,
             win: tuple[slice, slice]) -> FloatArray:
-    """The pixels of a window as float64, non-finite ones at -inf (below any threshold:
-    background)."""
+    """The pixels of a window as float64, non-finite ones at -inf.
+
+    At -inf they lie below any threshold: background.
+    """
     img = pixels[win].astype(np.float64)
     if finite is not None:
         img[~finite[win]] = -np.inf
@@ -64,9 +69,15 @@ def _window(pixels: npt.NDArray[np.floating], finite: BoolArray | None,
 
 def _segment(pixels: npt.NDArray[np.floating], finite: BoolArray | None,
              s: ContourExtractionSettings) -> tuple[BoolArray, int, int]:
-    """The workpiece: the largest connected region of finite pixels above the threshold, as a
-    mask over its bounding box, and the box's first row and column in the image. Labelled
-    within the bounding box of all such pixels only (the same regions, a smaller array)."""
+    """Segment the workpiece: the largest connected region of finite pixels above threshold.
+
+    It is labelled within the bounding box of all such pixels only (the same regions, a
+    smaller array).
+
+    Returns:
+        The region as a mask over its bounding box, and the box's first row and column in
+        the image.
+    """
     hot = np.greater(pixels, np.float64(s.threshold_c))  # compared in float64, as documented
     if finite is not None:
         hot &= finite
@@ -101,16 +112,21 @@ def _segment(pixels: npt.NDArray[np.floating], finite: BoolArray | None,
 
 def _paste(part: BoolArray, top: int, left: int, shape: tuple[int, int], r0: int,
            c0: int) -> BoolArray:
-    """The part's mask (its bounding box at top, left) in a window of the given shape whose
-    first pixel is (r0, c0)."""
+    """Paste the part's mask (its bounding box at top, left) into a window.
+
+    The window has the given shape and its first pixel at (r0, c0) in the image.
+    """
     out = np.zeros(shape, dtype=bool)
     out[top - r0:top - r0 + part.shape[0], left - c0:left - c0 + part.shape[1]] = part
     return out
 
 
 def _fill_holes(mask: BoolArray) -> BoolArray:
-    """``scipy.ndimage.binary_fill_holes`` (holes: background not 4-connected to the border),
-    by labelling the background once instead of dilating from the border: twice as fast."""
+    """Fill the holes of a mask, as ``scipy.ndimage.binary_fill_holes`` does.
+
+    Holes are background not 4-connected to the border. The background is labelled once
+    instead of dilated from the border: twice as fast.
+    """
     labels, _ = ndimage.label(~mask)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     return ~np.isin(labels, border[border > 0])
@@ -163,8 +179,10 @@ def _silhouette(
     img: FloatArray, mask: BoolArray, lam: float | None
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Left and right edge column per row, top and bottom edge row per column (NaN if none).
+
     Every line is independent, so the rows scanned from both ends go in one call, and so do the
-    columns."""
+    columns.
+    """
     n_r, n_c = img.shape
     rows = _first_edges(np.concatenate([img, img[:, ::-1]]),
                         np.concatenate([mask, mask[:, ::-1]]), lam)

@@ -37,10 +37,12 @@ def _cholesky(a: FloatArray) -> FloatArray | None:
 
 
 class _LMSubproblem:
-    """The Levenberg-Marquardt step for one Jacobian and scaling (MINPACK ``lmpar``, on the
-    normal equations): x = (J^T J + par D^2)^-1 J^T r; the step is -x. The Gauss-Newton step
-    (par = 0) and the bounds' ingredients do not depend on the step bound, so they are
-    computed once and reused by the retries after a rejected step."""
+    """The Levenberg-Marquardt step for one Jacobian and scaling.
+
+    This is MINPACK's ``lmpar`` on the normal equations: x = (J^T J + par D^2)^-1 J^T r; the
+    step is -x. The Gauss-Newton step (par = 0) and the bounds' ingredients do not depend on
+    the step bound, so they are computed once and reused by the retries after a rejected step.
+    """
 
     def __init__(self, jtj: FloatArray, jtr: FloatArray, diag: FloatArray) -> None:
         lapack = linalg.lapack
@@ -61,10 +63,12 @@ class _LMSubproblem:
         self.gnorm = float(np.sqrt(scaled_gradient @ scaled_gradient))
 
     def step(self, delta: float, par: float) -> tuple[FloatArray, float]:
-        """The step and par for the bound delta, starting from the previous par: par = 0 if
-        the Gauss-Newton step stays within 1.1 delta in the scaled norm |D x|, else par such
-        that |D x| is within 10 % of delta (at most 10 iterations of MINPACK's safeguarded
-        Newton iteration on par)."""
+        """The step and par for the bound delta, starting from the previous par.
+
+        par = 0 if the Gauss-Newton step stays within 1.1 delta in the scaled norm |D x|, else
+        par such that |D x| is within 10 % of delta (at most 10 iterations of MINPACK's
+        safeguarded Newton iteration on par).
+        """
         lapack = linalg.lapack
         dwarf = np.finfo(float).tiny
         diag, jtj, jtr = self.diag, self.jtj, self.jtr
@@ -108,12 +112,14 @@ class _LMSubproblem:
 
 def levenberg_marquardt(model: LeastSquaresProblem, x0: FloatArray, max_nfev: int,
                          tol: float = 1e-8) -> FloatArray:
-    """Minimise |r(p)|^2 from x0: MINPACK's ``lmder``, which ``scipy.optimize.least_squares``
-    runs for method="lm", x_scale="jac" and ftol = xtol = gtol = tol, step for step, but on the
-    normal equations from ``model.normal_equations`` instead of a QR factorisation of the
-    dense Jacobian. The same scaling (the Jacobian's column norms, never decreasing), initial
-    step bound (100 |D x0|), step acceptance, updates of the bound and of par, the same
-    stopping tests, and at most ``max_nfev`` residual evaluations.
+    """Minimise |r(p)|^2 from x0 by Levenberg-Marquardt, step for step as MINPACK's ``lmder``.
+
+    ``lmder`` is what ``scipy.optimize.least_squares`` runs for method="lm", x_scale="jac" and
+    ftol = xtol = gtol = tol; this one works on the normal equations from
+    ``model.normal_equations`` instead of a QR factorisation of the dense Jacobian. The same
+    scaling (the Jacobian's column norms, never decreasing), initial step bound (100 |D x0|),
+    step acceptance, updates of the bound and of par, the same stopping tests, and at most
+    ``max_nfev`` residual evaluations.
 
     The step for step matters: the silhouette's envelope has a kink wherever the widest slice
     changes, which shrinks the step bound, and many fits stop there or at ``max_nfev``. Where

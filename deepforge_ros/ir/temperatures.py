@@ -35,7 +35,8 @@ def _ring_means(
     ``scipy.ndimage.map_coordinates(order=1)`` would (the image extended by its edge values,
     the clearance by 0 outside), at a fraction of its cost. The rings go in blocks of about
     ``_RING_CHUNK_SAMPLES`` samples: temporaries that large or larger are returned to the
-    operating system when freed, and faulting them in again dominated the cost."""
+    operating system when freed, and faulting them in again dominated the cost.
+    """
     n_rings = rows.shape[0]
     if rows.size > _RING_CHUNK_SAMPLES and n_rings > 1:
         step = max(_RING_CHUNK_SAMPLES // rows.shape[1], 1)
@@ -75,7 +76,8 @@ def _extrapolate(
     """Fit value(dist) over the clean samples nearest to dist = 0 and evaluate at targets.
 
     The window is at least as long as the gap it bridges (down to the nearest target), so that
-    the noise of a far extrapolation grows with the gap, not with its square."""
+    the noise of a far extrapolation grows with the gap, not with its square.
+    """
     if not clean.any():
         return np.full(targets.shape, np.nan)
     d0 = float(dist[clean].min())
@@ -124,8 +126,12 @@ class _Sampler:
 
 
 def _measured_nodes(geo: _Geometry) -> tuple[FloatArray, FloatArray]:
-    """The 32 contour points on the measured outline (``contour_sample_indices``): relative
-    heights xi = z / H of the 21 lateral points and radii (px) of the 11 top-face points."""
+    """The 32 contour points on the measured outline (``contour_sample_indices``).
+
+    Returns:
+        The relative heights xi = z / H of the 21 lateral points and the radii (px) of the 11
+        top-face points.
+    """
     xi = np.linspace(0.0, 1.0, 4 * N_ROWS + 1)
     rho = np.linspace(geo.r_top, 0.0, 4 * N_COLS + 1)[1:]
     r_nodes, z_nodes, _ = resample_contour(np.concatenate([geo.radius(xi), rho]),
@@ -135,8 +141,11 @@ def _measured_nodes(geo: _Geometry) -> tuple[FloatArray, FloatArray]:
 
 
 def _reach(dist: FloatArray, clean: BoolArray, s: ContourExtractionSettings) -> float:
-    """How far from the end (dist = 0) ``_extrapolate`` may use clean samples for targets at
-    dist >= 0: the first clean one d0, plus the window or the gap (at most d0). Inf if none."""
+    """How far from the end (dist = 0) ``_extrapolate`` may use clean samples.
+
+    For targets at dist >= 0: the first clean one d0, plus the window or the gap (at most d0).
+    Inf if there is none.
+    """
     if not clean.any():
         return float("inf")
     d0 = float(dist[clean].min())
@@ -146,8 +155,9 @@ def _reach(dist: FloatArray, clean: BoolArray, s: ContourExtractionSettings) -> 
 def _lateral_values(
     sm: _Sampler, xi_nodes: FloatArray, s: ContourExtractionSettings
 ) -> tuple[FloatArray, IntArray, BoolArray, float]:
-    """Lateral values at heights xi_nodes H, their sample counts, the extrapolated mask, the
-    corner from below.
+    """Sample the lateral surface at the heights xi_nodes H.
+
+    Returns the values, their sample counts, the extrapolated mask and the corner from below.
 
     Blurred points are extrapolated along the height z (not along the image: near a die face
     a barrel is seen almost edge-on, many mm of height in a few px), from the clean rings of a
@@ -197,8 +207,10 @@ def _lateral_values(
 def _top_values(
     sm: _Sampler, rho_nodes: FloatArray, s: ContourExtractionSettings
 ) -> tuple[FloatArray, IntArray, BoolArray, float]:
-    """Top-face values at radii rho_nodes (rim to axis), counts, extrapolated mask, the corner
-    from inside."""
+    """Sample the top face at the radii rho_nodes (rim to axis).
+
+    Returns the values, their sample counts, the extrapolated mask and the corner from inside.
+    """
     margin = s.edge_margin_px
     r_top = sm.geo.r_top
     band = margin + s.extrapolation_window_px + 2.0
