@@ -28,37 +28,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import torch
 
 from benchmarks.machine import describe
-from deepforge_ros.control.closed_loop import PAPER_CASE, measure_contour
+from deepforge_ros.control.closed_loop import PAPER_CASE
 from deepforge_ros.control.mpc import History, MPCSettings, WaitTimeMPC
-from deepforge_ros.model.inference import SoftSensor, validate_inputs
-from sim_plant.camera import CameraSettings, IRCamera
-from sim_plant.process import Plant
+from deepforge_ros.control.reference import TorchReference
+from deepforge_ros.control.reference import paper_case_histories as histories
+from deepforge_ros.model.inference import SoftSensor
 
 RESULTS = Path(__file__).with_name("results") / "mpc.json"
 TARGETS_MS = {1: 100.0, 2: 20.0, 3: 20.0}  # issue targets on this CPU
 TARGET_SPEEDUP = 20.0  # grid vs dual annealing, every decision point
 PAPER_S_PER_DECISION = (1.0, 2.0)
 HOT_OFFSET_K = 80.0  # contours this much hotter: no plan meets the spec (nothing is pruned)
-
-
-def histories() -> list[History]:
-    """The three decision points of the paper case, with measured contours."""
-    plant = Plant()
-    camera = IRCamera(CameraSettings(noise_sigma_k=PAPER_CASE.ir_noise_k), seed=1)
-    state = plant.start(PAPER_CASE.oven_temperature_c, PAPER_CASE.transport_time_s)
-    contours = [measure_contour(camera, plant, state)]
-    waits = [float(PAPER_CASE.forced_first_wait_s or 10.0), 10.0]
-    out = [History(list(contours), [], PAPER_CASE.transport_time_s)]
-    for k in (1, 2):
-        plant.stroke(state, 0.1)
-        plant.wait(state, waits[k - 1])
-        contours.append(measure_contour(camera, plant, state))
-        out.append(History(list(contours), waits[:k], PAPER_CASE.transport_time_s))
-    return out
 
 
 def same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -92,23 +75,6 @@ def time_decisions(runs: dict[str, tuple[WaitTimeMPC, History, int]]) -> dict[st
                      "violations": plan.violations, "evaluations": plan.evaluations,
                      "status": plan.status}
     return out
-
-
-class TorchReference:
-    """The soft sensor's torch path (validate, normalize, ``DeepForgeNet`` under inference mode
-    on one thread, denormalize): ``predict`` only, so the MPC evaluates it without shortcuts."""
-
-    def __init__(self, sensor: SoftSensor) -> None:
-        self.sensor = sensor
-
-    def predict(self, contours_c: npt.ArrayLike, strategy_rows: npt.ArrayLike
-                ) -> npt.NDArray[np.float32]:
-        c, r = (torch.from_numpy(a) for a in validate_inputs(contours_c, strategy_rows))
-        norm = self.sensor.normalization
-        with torch.inference_mode():
-            out = self.sensor.network(norm.contours(c, (c != 0).any(2)),
-                                      norm.strategy(r, (r != 0).any(2)))
-            return norm.physical_outputs(out).numpy()
 
 
 def main() -> None:

@@ -168,3 +168,9 @@ def test_the_rules_catch_each_kind_of_violation(module: str, imported: str,
 def test_evaluation_may_judge_the_controller_on_the_plant() -> None:
     assert violations("deepforge_ros.control.closed_loop",
                       {"sim_plant.process", "deepforge_ros.control.mpc"}) == []
+
+
+def test_no_test_imports_the_benchmarks() -> None:
+    offenders = [f.name for f in sorted((ROOT / "tests").rglob("*.py"))
+                 if any(_within(n, "benchmarks") for n in _imports(f))]
+    assert not offenders, offenders

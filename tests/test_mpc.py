@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.bench_mpc import TorchReference, histories
 from deepforge_ros import layout
 from deepforge_ros.control import History, MPCSettings, WaitTimeMPC
 from deepforge_ros.control import mpc as mpc_module
 from deepforge_ros.control.mpc import grid_combinations
+from deepforge_ros.control.reference import TorchReference
+from deepforge_ros.control.reference import paper_case_histories as histories
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.spec import PartSpec
 
@@ -252,7 +253,8 @@ def test_bounded_grid_search_equals_the_exhaustive_one_on_the_shipped_model(
     bounded = WaitTimeMPC(sensor, MPCSettings())
     full = WaitTimeMPC(sensor, MPCSettings(grid_pruning=False))
     for h in paper_histories:
-        shifted = History([c + offset_c for c in h.contours_c], list(h.waits_done_s),
+        shifted = History([None if c is None else c + offset_c for c in h.contours_c],
+                          list(h.waits_done_s),
                           h.transport_time_s)
         a, b = bounded.plan(shifted), full.plan(shifted)
         assert not a.fallback and not b.fallback, (a.status, b.status)

@@ -1,6 +1,6 @@
-"""Soak of the graph in real time (benchmarks/bench_soak.py): nothing lost, no memory growth,
-stable latencies. CI runs a short soak; the 200-cycle one is slow (`make test-slow`) and its
-record is benchmarks/results/soak.json."""
+"""Soak of the graph in real time (deepforge_ros/soak.py): nothing lost, no memory growth,
+stable latencies. CI runs a short soak; the 200-cycle one is slow (`make test-slow`);
+benchmarks/bench_soak.py records one in benchmarks/results/soak.json."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.bench_soak import MAX_RSS_GROWTH, soak
+from deepforge_ros.soak import MAX_RSS_GROWTH, soak
 
 
 def check(result: dict, cycles: int, memory: bool) -> None:
