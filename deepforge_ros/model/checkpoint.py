@@ -72,6 +72,7 @@ class Checkpoint:
 
     @property
     def config(self) -> NetworkConfig:
+        """The network's architecture."""
         return self.network.config
 
 

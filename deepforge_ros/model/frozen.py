@@ -75,9 +75,13 @@ def _f32(value: Any) -> Float32Array:
 
 @dataclass(frozen=True, eq=False)
 class OutputSubset:
-    """Some outputs of the network: flat indices into the (6, 21, 11) state and the columns of
-    the output layer that compute them (weight (in, n), a view for a contiguous range; bias
-    (n,))."""
+    """Some outputs of the network and the columns of the output layer that compute them.
+
+    Attributes:
+        indices: flat indices into the (6, 21, 11) state.
+        weight: the output layer's columns for them, (in, n); a view for a contiguous range.
+        bias: their biases, (n,).
+    """
 
     indices: IndexArray
     weight: Float32Array
@@ -88,8 +92,10 @@ class OutputSubset:
 
 
 class FrozenNetwork:
-    """Inference-only float32 copy of a ``DeepForgeNet``: normalized inputs -> normalized
-    outputs (B, 1386), the flat (6, 21, 11) state."""
+    """Inference-only float32 numpy copy of a ``DeepForgeNet``.
+
+    It maps normalized inputs to normalized outputs (B, 1386), the flat (6, 21, 11) state.
+    """
 
     def __init__(self, network: DeepForgeNet) -> None:
         config = network.config
@@ -139,8 +145,11 @@ class FrozenNetwork:
 
     # ------------------------------------------------------------------ parts
     def encode(self, contours: Float32Array) -> Float32Array:
-        """(P, 3, 32) normalized contours -> (P, H1): the contour part of the first linear
-        layer's pre-activation, its bias included."""
+        """(P, 3, 32) normalized contours -> (P, H1), through the conv and GRU branch.
+
+        The result is the contour part of the first linear layer's pre-activation, its bias
+        included.
+        """
         p, n, pad = len(contours), self.n_points, self.kernel_size // 2
         x = np.asarray(contours, dtype=np.float32).transpose(0, 2, 1)  # (P, 32, channels)
         for weight, bias in self._conv:
@@ -166,7 +175,8 @@ class FrozenNetwork:
         """torch.nn.GRU (one layer, batch_first, h_0 = 0) over (P, 32, C) -> (P, 32 * hidden).
 
         torch's equations: r, z = sigmoid(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z}),
-        n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), h' = n + z * (h - n)."""
+        n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), h' = n + z * (h - n).
+        """
         p, n, h = len(x), self.n_points, self.gru_hidden
         gates_in = (x.reshape(p * n, -1) @ self._w_ih).reshape(p, n, 3 * h)
         gates_in += self._b_ih
@@ -203,8 +213,11 @@ class FrozenNetwork:
         return np.asarray(strategy, dtype=np.float32).reshape(-1, N_STRATEGY) @ self._w1_strategy
 
     def hidden(self, pre_activation: Float32Array) -> Float32Array:
-        """(M, H1) first-layer pre-activation -> (M, H_last) the last hidden layer (after its
-        ReLU): everything but the output layer. ``pre_activation`` is overwritten."""
+        """(M, H1) first-layer pre-activation -> (M, H_last) the last hidden layer.
+
+        This is everything but the output layer (the last hidden layer after its ReLU).
+        ``pre_activation`` is overwritten.
+        """
         x = np.maximum(pre_activation, 0.0, out=pre_activation)
         for weight, bias in self._layers[:-1]:
             x = product(x, weight)
@@ -214,8 +227,10 @@ class FrozenNetwork:
 
     def output(self, hidden: Float32Array, outputs: OutputSubset | None = None
                ) -> Float32Array:
-        """(M, H_last) last hidden layer -> (M, 1386) normalized outputs, or (M, n) of an
-        ``OutputSubset`` (only those columns of the output layer)."""
+        """(M, H_last) last hidden layer -> (M, 1386) normalized outputs.
+
+        With an ``OutputSubset``, (M, n): only those columns of the output layer are computed.
+        """
         weight, bias = self._layers[-1] if outputs is None else (outputs.weight, outputs.bias)
         out = product(hidden, weight)
         out += bias
@@ -243,7 +258,8 @@ class BlasThreads:
     The BLAS libraries are found once (threadpoolctl scans the loaded libraries: milliseconds);
     ``set`` then reads each one's count (a C call, under a microsecond) and switches only those
     that differ; ``restore`` undoes it. Like ``torch.set_num_threads`` the setting is
-    process-global while it lasts: other threads calling the BLAS meanwhile see it too."""
+    process-global while it lasts: other threads calling the BLAS meanwhile see it too.
+    """
 
     def __init__(self) -> None:
         self._controllers = ThreadpoolController().select(user_api="blas").lib_controllers
@@ -259,5 +275,6 @@ class BlasThreads:
 
     @staticmethod
     def restore(changed: list[tuple[Any, int]]) -> None:
+        """Put back the thread counts that ``set`` changed."""
         for controller, previous in changed:
             controller.set_num_threads(previous)

@@ -50,8 +50,11 @@ ArrayLike = npt.ArrayLike | torch.Tensor
 
 
 def default_checkpoint_candidates() -> list[Path]:
-    """Where the shipped checkpoint is looked for: the package directory (source checkout or
-    installed module), then ``share/deepforge_ros/models`` of the ament index."""
+    """The paths where the shipped checkpoint is looked for, in order.
+
+    First the package directory (source checkout or installed module), then
+    ``share/deepforge_ros/models`` of the ament index.
+    """
     candidates = [Path(__file__).resolve().parents[1] / "models" / DEFAULT_CHECKPOINT_NAME]
     try:
         from ament_index_python.packages import (
@@ -70,6 +73,11 @@ def default_checkpoint_candidates() -> list[Path]:
 
 
 def default_checkpoint_path() -> Path:
+    """The shipped checkpoint: the first of ``default_checkpoint_candidates`` that exists.
+
+    Raises:
+        FileNotFoundError: none exists; the message names the places looked in.
+    """
     candidates = default_checkpoint_candidates()
     for path in candidates:
         if path.is_file():
@@ -106,9 +114,18 @@ def _locate(mask: npt.NDArray[np.bool_]) -> tuple[int, ...]:
 
 
 def check_contours(contours: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
-    """(B, 3, 32) C: each contour absent (all 0) or every value within the plausible surface
-    temperatures (which excludes NaN and inf), and the latest one present. Returns (B, 3)
-    present; raises ValueError naming the first problem."""
+    """Check (B, 3, 32) contour windows (C) and tell which contours are present.
+
+    Each contour must be absent (all 0) or have every value within the plausible surface
+    temperatures [CONTOUR_MIN_C, CONTOUR_MAX_C] (which excludes NaN and inf), and the latest
+    one must be present.
+
+    Returns:
+        (B, 3) flags, True where a contour is present.
+
+    Raises:
+        ValueError: naming the first problem.
+    """
     # NaN counts as present, and then fails the range check.
     present = np.asarray(contours.any(axis=2))
     plausible = (contours >= CONTOUR_MIN_C) & (contours <= CONTOUR_MAX_C)
@@ -131,9 +148,11 @@ _SCALAR_ROWS = 16  # up to this batch size the row rule runs on Python floats (1
 
 def _row_flags_scalar(rows: npt.NDArray[np.float32]
                       ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]] | None:
-    """``check_rows``'s rule on Python floats, for small batches where numpy's per-call
-    overhead dominates: (present, stroke 1) flags, or None when any sample breaks the rule
-    (``check_rows`` then names the problem)."""
+    """``check_rows``'s rule on Python floats, for small batches.
+
+    There numpy's per-call overhead dominates. Returns the (present, stroke 1) flags, or None
+    when any sample breaks the rule (``check_rows`` then names the problem).
+    """
     present: list[bool] = []
     first: list[bool] = []
     for sample in rows.tolist():
@@ -161,10 +180,18 @@ def _row_flags_scalar(rows: npt.NDArray[np.float32]
 
 def check_rows(rows: npt.NDArray[np.float32]
                ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-    """(B, 3, 3) strategy rows: absent (all-zero) rows first, the last row present, finite
-    values, upsetting time > 0 and wait / transport >= 0 in present rows, a transport time only
-    in stroke 1's row (the first present one). Returns (B, 3) present and (B, 3) stroke 1;
-    raises ValueError naming the first problem."""
+    """Check (B, 3, 3) strategy rows (s) and tell which are present and which is stroke 1.
+
+    The rule: absent (all-zero) rows first, the last row present, finite values, upsetting
+    time > 0 and wait / transport >= 0 in present rows, a transport time only in stroke 1's row
+    (the first present one).
+
+    Returns:
+        (B, 3) flags of the present rows and (B, 3) flags of stroke 1's row.
+
+    Raises:
+        ValueError: naming the first problem.
+    """
     if len(rows) <= _SCALAR_ROWS:
         flags = _row_flags_scalar(rows)
         if flags is not None:
@@ -219,8 +246,16 @@ def _batched(contours_c: ArrayLike, strategy_rows: ArrayLike
 
 def validate_inputs(contours_c: ArrayLike, strategy_rows: ArrayLike
                     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Check and batch the inputs: (B, 3, 32) C and (B, 3, 3) s (a single (3, 32) / (3, 3)
-    sample becomes B = 1). Raises ValueError naming the first problem."""
+    """Check and batch the inputs of a prediction: (B, 3, 32) C and (B, 3, 3) s.
+
+    A single (3, 32) / (3, 3) sample becomes B = 1.
+
+    Returns:
+        The contours and the strategy rows as float32 batches.
+
+    Raises:
+        ValueError: naming the first problem.
+    """
     contours, rows = _batched(contours_c, strategy_rows)
     if len(rows) != len(contours):
         raise ValueError(f"batch sizes differ: {len(contours)} contours, {len(rows)} strategies")
@@ -230,9 +265,16 @@ def validate_inputs(contours_c: ArrayLike, strategy_rows: ArrayLike
 
 def decision_contours(k: int, contours_c: Sequence[ArrayLike | None] | ArrayLike
                       ) -> npt.NDArray[np.float32]:
-    """The (..., 3, 32) contour window for predicting y_k from contours s0, s1, ... (at least k,
-    (..., n, 32); a list may hold None for a lost frame, encoded as an absent, all-zero
-    contour)."""
+    """The (..., 3, 32) contour window for predicting y_k from the contour history s0, s1, ...
+
+    Args:
+        k: the stroke whose state is predicted (1..3).
+        contours_c: at least k contours, (..., n, 32); a list may hold None for a lost frame,
+            encoded as an absent, all-zero contour.
+
+    Raises:
+        ValueError: fewer than k contours, or contours that are not of 32 points.
+    """
     index = window(k)
     if isinstance(contours_c, Sequence) and not isinstance(contours_c, np.ndarray):
         contours_c = np.stack([np.zeros(layout.N_CONTOUR, dtype=np.float32) if c is None
@@ -247,9 +289,17 @@ def decision_contours(k: int, contours_c: Sequence[ArrayLike | None] | ArrayLike
 
 
 def decision_rows(k: int, strategy_rows: ArrayLike) -> npt.NDArray[np.float32]:
-    """The (..., 3, 3) strategy rows of strokes k-2..k from the rows of strokes 1, 2, ... (at
-    least k, (..., m, 3), as ``Strategy.rows()`` builds them): absent strokes 0, transport only
-    in stroke 1's row."""
+    """The (..., 3, 3) strategy rows of strokes k-2..k from the rows of strokes 1, 2, ...
+
+    Absent strokes are 0, and the transport time stays only in stroke 1's row.
+
+    Args:
+        k: the stroke whose state is predicted (1..3).
+        strategy_rows: at least k rows, (..., m, 3), as ``Strategy.rows()`` builds them.
+
+    Raises:
+        ValueError: fewer than k rows, or rows that are not of 3 values.
+    """
     index = window(k)
     rows = _as_array(strategy_rows, "strategy_rows")
     if rows.ndim < 2 or rows.shape[-2] < k or rows.shape[-1] != N_STRATEGY_COLS:
@@ -314,7 +364,8 @@ class SoftSensor:
     """A loaded soft sensor (network + normalization).
 
     ``network`` is the checkpoint's torch module (training, evaluation); predictions use the
-    float32 numpy copy made here (``frozen``), so later edits of ``network`` are not seen."""
+    float32 numpy copy made here (``frozen``), so later edits of ``network`` are not seen.
+    """
 
     def __init__(self, checkpoint: Checkpoint, num_threads: int | None = 1) -> None:
         self.checkpoint = checkpoint
@@ -342,9 +393,11 @@ class SoftSensor:
 
     @property
     def model_id(self) -> str:
+        """The checkpoint's model id (what results and plans record)."""
         return self.checkpoint.model_id
 
     def info(self) -> dict[str, Any]:
+        """JSON-ready identity of the model: id, path, architecture, contour key, dataset hash."""
         return {"model_id": self.model_id, "path": str(self.checkpoint.path),
                 "architecture": self.checkpoint.config.to_dict(),
                 "contour_key": self.checkpoint.dataset.get("contour_key"),
@@ -352,8 +405,16 @@ class SoftSensor:
 
     def predict(self, contours_c: ArrayLike, strategy_rows: ArrayLike
                 ) -> npt.NDArray[np.float32]:
-        """(B, 3, 32) contours (C; an absent one all 0) and (B, 3, 3) strategy rows (s; absent
-        rows all 0) -> (B, 6, 21, 11) fields in physical units (layout.CHANNELS)."""
+        """Predict the (B, 6, 21, 11) fields in physical units (layout.CHANNELS).
+
+        Args:
+            contours_c: (B, 3, 32) contours (C; an absent one all 0), or one (3, 32) sample.
+            strategy_rows: (B, 3, 3) strategy rows (s; absent rows all 0), or one (3, 3).
+
+        Raises:
+            ValueError: inputs that break the rules of ``check_contours``, ``check_rows`` or
+                ``check_pairing``, or batches of different sizes.
+        """
         contours, rows = _batched(contours_c, strategy_rows)
         if len(rows) != len(contours):
             raise ValueError(f"batch sizes differ: {len(contours)} contours, {len(rows)} "
@@ -372,8 +433,11 @@ class SoftSensor:
         return self._physical(out, None).reshape(-1, *layout.STATE_SHAPE)
 
     def encode(self, contours_c: ArrayLike) -> ContourEncoding:
-        """Checked (P, 3, 32) contour windows (C) through the contour branch of the network,
-        for ``decode``: the part of a prediction that depends on the contours only."""
+        """Run checked (P, 3, 32) contour windows (C) through the network's contour branch.
+
+        The result, for ``decode``, is the part of a prediction that depends on the contours
+        only.
+        """
         contours = _batch(_as_array(contours_c, "contours_c"), contours_c, "contours_c",
                           (N_CONTOURS, layout.N_CONTOUR), need_one=True)
         present = check_contours(contours)
@@ -388,8 +452,10 @@ class SoftSensor:
     def decode(self, encoding: ContourEncoding, strategy_rows: ArrayLike,
                contour_index: npt.ArrayLike, outputs: npt.ArrayLike | None = None
                ) -> npt.NDArray[np.float32]:
-        """Predict M samples from encoded contour windows: sample i has the contours encoded at
-        ``contour_index[i]`` and the strategy rows ``strategy_rows[i]``.
+        """Predict M samples from encoded contour windows.
+
+        Sample i has the contours encoded at ``contour_index[i]`` and the strategy rows
+        ``strategy_rows[i]``.
 
         ``decode(encode(c), r, index)`` equals ``predict(c[index], r)`` up to float rounding,
         but each distinct window goes through the conv + GRU once (the MPC's rollouts: all
@@ -411,8 +477,10 @@ class SoftSensor:
 
     def hidden(self, encoding: ContourEncoding, strategy_rows: ArrayLike,
                contour_index: npt.ArrayLike) -> HiddenState:
-        """The first part of ``decode``: M samples (arguments as there) through the network up
-        to its output layer, for ``outputs``."""
+        """The first part of ``decode``: M samples through the network up to its output layer.
+
+        The arguments are as in ``decode``; the result is for ``outputs``.
+        """
         rows = _batch(_as_array(strategy_rows, "strategy_rows"), strategy_rows, "strategy_rows",
                       (N_STRATEGY_ROWS, N_STRATEGY_COLS), need_one=False)
         index = np.asarray(contour_index)
@@ -436,11 +504,20 @@ class SoftSensor:
 
     def outputs(self, hidden: HiddenState, outputs: npt.ArrayLike | None = None,
                 samples: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]:
-        """The second part of ``decode``: the output layer of some samples of ``hidden`` (all
-        when None), for all outputs -> (S, 6, 21, 11) states, or for the flat ``outputs`` ->
-        (S, len(outputs)) physical values. Only the requested columns and rows are computed, so
-        a caller can rank many samples on a few outputs and then get one sample's full state
-        for a single product (the MPC's chosen plan)."""
+        """The second part of ``decode``: the output layer of some samples of ``hidden``.
+
+        Only the requested columns and rows are computed, so a caller can rank many samples on
+        a few outputs and then get one sample's full state for a single product (the MPC's
+        chosen plan).
+
+        Args:
+            hidden: from ``hidden``.
+            outputs: flat indices into the (6, 21, 11) state, or None for all of them.
+            samples: indices of the samples of ``hidden`` to compute, or None for all.
+
+        Returns:
+            (S, 6, 21, 11) states for all outputs, or (S, len(outputs)) physical values.
+        """
         activations = hidden.activations
         if samples is not None:
             activations = activations[np.asarray(samples, dtype=np.intp).reshape(-1)]
@@ -463,8 +540,11 @@ class SoftSensor:
 
     def _normalized_rows(self, rows: npt.NDArray[np.float32], present: npt.NDArray[np.bool_],
                          stroke_one: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
-        """(M, 3, 3) s -> normalized (M, 9); absent rows 0, transport only in stroke 1's row
-        (``Normalization.strategy``)."""
+        """(M, 3, 3) s -> normalized (M, 9).
+
+        Absent rows are 0 and the transport time counts only in stroke 1's row
+        (``Normalization.strategy``).
+        """
         s = (rows - self._strategy_lo) / self._strategy_scale
         s[:, :, :2] *= present[:, :, None]
         s[:, :, 2] *= stroke_one

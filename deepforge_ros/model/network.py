@@ -66,6 +66,11 @@ class NetworkConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> NetworkConfig:
+        """Rebuild a configuration from ``to_dict``'s output (e.g. a checkpoint's).
+
+        Raises:
+            ValueError: an unknown key, or a value the configuration does not accept.
+        """
         known = {f.name for f in fields(cls)}
         unknown = set(data) - known
         if unknown:
@@ -99,6 +104,11 @@ class DeepForgeNet(nn.Module):
         self.head = nn.Sequential(*layers)
 
     def forward(self, contours: torch.Tensor, strategy: torch.Tensor) -> torch.Tensor:
+        """Predict normalized (B, 6, 21, 11) states from (B, 3, 32) contours and (B, 9) rows.
+
+        The contours go through the 1-D convolutions and the GRU along the 32 points; its
+        sequence and the strategy feed the fully connected head.
+        """
         features = self.conv(contours)  # (B, C, 32)
         sequence, _ = self.gru(features.transpose(1, 2))  # along the points: (B, 32, hidden)
         if self.config.relu_after_gru:
@@ -108,6 +118,7 @@ class DeepForgeNet(nn.Module):
 
 
 def parameter_count(network: nn.Module) -> int:
+    """Number of trainable and frozen parameters (weights and biases) of a network."""
     return sum(p.numel() for p in network.parameters())
 
 
