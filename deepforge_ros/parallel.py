@@ -23,12 +23,15 @@ import re
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 DEFAULT_RETRIES = 3
 """How many times a task is run again after its worker died (a lost worker costs its tasks)."""
 CONNECT_TIMEOUT_S = 20.0
 SCHEDULER_PATTERN = re.compile(r"^(tcp|tls)://[^\s:/]+:\d{1,5}$")
+DASK_CONFIG_FILE = Path(__file__).with_name("config") / "dask.yaml"
+"""The project's Dask settings (workers elsewhere: ``DASK_CONFIG=<this file> dask worker``)."""
 
 
 class ClusterError(RuntimeError):
@@ -103,17 +106,35 @@ def cluster(workers: int = 2, scheduler: str | None = None,
         return
     if workers < 1:
         raise ClusterError(f"--workers must be >= 1, got {workers}")
+    import dask
+
     # No dashboard; the scheduler's health endpoint on a free port (not 8787: another cluster
-    # on this machine may hold it).
-    local = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                         host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                         scheduler_kwargs={"dashboard": False}, silence_logs=logging.ERROR)
+    # on this machine may hold it). The nannies read the worker environment when built.
+    with dask.config.set(dask_settings()):
+        local = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                             host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                             scheduler_kwargs={"dashboard": False}, silence_logs=logging.ERROR)
     client = Client(local)
     try:
         yield client
     finally:
         client.close()
         local.close()
+
+
+def dask_settings(path: Path = DASK_CONFIG_FILE) -> dict[str, Any]:
+    """The settings of ``path`` as dotted Dask keys (``dask.config.set`` replaces a nested
+    value whole; dotted keys change only the leaves named)."""
+    import yaml
+
+    def flatten(prefix: str, value: Any) -> Iterator[tuple[str, Any]]:
+        if isinstance(value, dict):
+            for key, inner in value.items():
+                yield from flatten(f"{prefix}.{key}" if prefix else str(key), inner)
+        else:
+            yield prefix, value
+
+    return dict(flatten("", yaml.safe_load(path.read_text())))
 
 
 def worker_pids(client: Any) -> dict[str, int]:

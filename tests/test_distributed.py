@@ -67,7 +67,8 @@ def _worker_view() -> dict[str, Any]:
             "sigterm": signal.getsignal(signal.SIGTERM) == signal.SIG_DFL,
             "sigint": repr(signal.getsignal(signal.SIGINT)),
             "threads": [t.name for t in threading.enumerate()],
-            "active_count": threading.active_count(), "rclpy": "rclpy" in sys.modules}
+            "active_count": threading.active_count(), "rclpy": "rclpy" in sys.modules,
+            "malloc_trim": os.environ.get("MALLOC_TRIM_THRESHOLD_")}
 
 
 def test_workers_start_clean_even_when_the_caller_is_a_ros_process() -> None:
@@ -98,6 +99,7 @@ def test_workers_start_clean_even_when_the_caller_is_a_ros_process() -> None:
         assert "caller-only-thread" not in view["threads"], view
         # Only the worker's own threads (event loop, the one task thread, Dask's helpers).
         assert view["active_count"] == len(view["threads"]) <= 8, view
+        assert view["malloc_trim"] is None  # deepforge_ros/config/dask.yaml (FE speed)
 
 
 def test_dataset_is_bit_identical_on_one_and_two_workers(
@@ -191,6 +193,11 @@ def test_closed_loop_suite_on_the_cluster_equals_the_suite_in_this_process(
             assert [d.planned_waits_s for d in a.decisions] == \
                 [d.planned_waits_s for d in b.decisions]
             assert np.array_equal(a.contour_errors_k, b.contour_errors_k, equal_nan=True)
+    # One run with a client: its oracle's branches are tasks, the run stays in this process.
+    single = ClosedLoop(None, settings, plant=Plant(COARSE), client=client2).run(
+        scenarios[0], "oracle")
+    assert single.waits_s == here["oracle"][0].waits_s
+    assert single.final_grain_um.tobytes() == here["oracle"][0].final_grain_um.tobytes()
 
 
 def test_a_malformed_or_unreachable_scheduler_is_one_clear_error() -> None:

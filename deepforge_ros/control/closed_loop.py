@@ -217,7 +217,7 @@ class ClosedLoop:
             from deepforge_ros.parallel import Task, run_tasks
 
             settings, material = self.plant.settings, self.plant.material
-            tag = _token((scenario, k, grid, settings, material, _token(stroked)))
+            tag = _token((scenario, k, grid, settings, material, stroked))
             tasks = [Task(f"oracle-branch-{tag}-{i:02d}", _oracle_branch_task,
                           (settings, material, stroked, scenario.upsetting_times_s, k, w, grid))
                      for i, w in enumerate(grid)]
