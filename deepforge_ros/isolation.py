@@ -1,6 +1,8 @@
-"""Isolation of ROS traffic for a run (``deepforge run``, a test session): a ROS_DOMAIN_ID no
-other concurrent run on this host holds, and discovery limited to this host, so a run never
-sees (or sends to) another graph and no packet leaves loopback."""
+"""Isolation of ROS traffic for a run (``deepforge run``, a test session).
+
+A run gets a ROS_DOMAIN_ID no other concurrent run on this host holds, and discovery limited to
+this host, so it never sees (or sends to) another graph and no packet leaves loopback.
+"""
 
 from __future__ import annotations
 
@@ -55,7 +57,9 @@ def isolate(domain: int) -> None:
 
 def clean_shared_memory() -> None:
     """Remove Fast DDS shared-memory segments left by killed participants (none if all clean).
-    Without the fastdds tool (a plain-Python test run outside env.sh) there is nothing to do."""
+
+    Without the fastdds tool (a plain-Python test run outside env.sh) there is nothing to do.
+    """
     tool = shutil.which("fastdds")
     if tool:
         subprocess.run([tool, "shm", "clean"], capture_output=True, timeout=30, check=False)

@@ -1,5 +1,6 @@
-"""Did the press apply what the controller commanded? A recorded run's check (the run report,
-``deepforge replay --rerun``).
+"""Did the press apply what the controller commanded? A recorded run's check.
+
+The run report and ``deepforge replay --rerun`` run it.
 
 Inputs are the recorded wait-time commands and press events of one press. The controller's
 commands are, with the controller's public key(s), the ones whose signature verifies, each
@@ -42,11 +43,16 @@ class CommandAudit:
 
     @property
     def authenticated(self) -> bool:
+        """Whether commands are verified with public keys (else the first one per wait counts)."""
         return self._verifier is not None
 
     def on_command(self, command: Command) -> bool:
-        """Record a command (in recorded order); True if it counts as the controller's (the
-        first one for its wait, for the report's latency and decision columns)."""
+        """Record a command, in recorded order.
+
+        Returns:
+            True if it counts as the controller's: the first one for its wait, for the report's
+            latency and decision columns.
+        """
         key = (command.workpiece_id, command.stroke_index)
         first = key not in self.controller
         if self._verifier is not None:
@@ -68,6 +74,7 @@ class CommandAudit:
         return False
 
     def on_event(self, event: Event) -> None:
+        """Record a press event: each WAIT_END, and the rejected commands its detail lists."""
         if event.phase not in (Phase.WAIT_END, Phase.QUENCH):
             return
         if event.phase == Phase.WAIT_END:
@@ -76,8 +83,11 @@ class CommandAudit:
         self.rejected += [(event.workpiece_id, event.stroke_index, r) for r in reasons]
 
     def expected_wait(self, workpiece_id: str, k: int) -> tuple[float | None, int | None]:
-        """The controller's wait k for a part: (seconds, the stroke of the command it is
-        from), from its latest command for wait k or earlier; (None, None) if it sent none."""
+        """The controller's wait k for a part, from its latest command for wait k or earlier.
+
+        Returns:
+            (seconds, the stroke of the command it is from), or (None, None) if it sent none.
+        """
         for j in range(k, 0, -1):
             command = self.controller.get((workpiece_id, j))
             if command is None:
@@ -88,6 +98,12 @@ class CommandAudit:
         return None, None
 
     def check_wait(self, event: Event) -> dict[str, Any]:
+        """Compare the wait a WAIT_END applied with the one the controller commanded.
+
+        Returns:
+            JSON-ready: the part, the stroke, the applied and expected seconds, the source the
+            press named, a status ("ok", "differs", "default" or "forced") and a note.
+        """
         wp, k = event.workpiece_id, event.stroke_index
         source, _ = parse_wait_end_detail(event.detail)
         expected, origin = self.expected_wait(wp, k)
@@ -126,8 +142,7 @@ class CommandAudit:
 
 
 def format_audit(result: dict[str, Any], indent: str = "  ") -> list[str]:
-    """Lines for a terminal: one headline, then each difference, rejection and foreign
-    command."""
+    """Lines for a terminal: one headline, then each difference, rejection and foreign command."""
     how = (f"verified with key(s) {', '.join(result['trusted_keys'])}"
            if result["authenticated"] else "NOT verified (no public key given)")
     n = len(result["waits"])

@@ -1,6 +1,7 @@
-"""Application-level authentication of wait-time commands (SECURITY.md, "Authenticated
-commands"): the controller signs every ``WaitTimeCommand`` with an Ed25519 private key, and the
-press (and every later verifier: the run report, ``replay --rerun``) holds only the public key.
+"""Application-level authentication of wait-time commands (SECURITY.md, "Authenticated commands").
+
+The controller signs every ``WaitTimeCommand`` with an Ed25519 private key, and the press (and
+every later verifier: the run report, ``replay --rerun``) holds only the public key.
 
 What is signed is ``canonical(command)``: a domain-separation tag, then every field of the
 command as the message carries it (workpiece id, stroke, wait, the whole plan, the predicted
@@ -70,8 +71,9 @@ def _f32(value: float) -> bytes:
 
 def canonical(command: Command, key_id: str | None = None, sequence: int | None = None
               ) -> bytes:
-    """The bytes a command's signature covers: every field the message carries, in a fixed
-    layout (lengths prefixed, numbers big-endian, float32 fields as float32).
+    """The bytes a command's signature covers: every field the message carries.
+
+    The layout is fixed: lengths prefixed, numbers big-endian, float32 fields as float32.
 
     Args:
         command: the command (its own ``key_id`` and ``sequence`` unless given here).
@@ -224,21 +226,27 @@ def split_paths(text: str) -> list[str]:
 
 # ---------------------------------------------------------------------------- sign, verify
 class CommandSigner:
-    """The controller's side: fills in key id, sequence number and signature."""
+    """The controller's side: fills in key id, sequence number and signature.
+
+    Args:
+        private_key: the controller's key.
+        first_sequence: the number before the first command's (default: the wall clock in ns
+            now, so that a restarted controller continues above its earlier numbers).
+    """
 
     def __init__(self, private_key: Ed25519PrivateKey, first_sequence: int | None = None
                  ) -> None:
-        """Args:
-            private_key: the controller's key.
-            first_sequence: the number before the first command's (default: the wall clock in
-                ns now, so that a restarted controller continues above its earlier numbers).
-        """
         self._key = private_key
         self.key_id = key_id_of(private_key.public_key())
         self.sequence = time.time_ns() if first_sequence is None else int(first_sequence)
 
     @classmethod
     def from_file(cls, path: Path | str) -> CommandSigner:
+        """A signer with the private key of a PEM file (``load_private_key``).
+
+        Raises:
+            KeyFileError: as ``load_private_key``.
+        """
         return cls(load_private_key(path))
 
     def sign(self, command: Command) -> Command:
@@ -285,12 +293,17 @@ class CommandVerifier:
         return None
 
     def verify(self, command: Command, now_ns: int | None = None) -> str | None:
-        """Why ``command`` must be refused as not authentic (None: accept it). An authentic
-        command advances its key's sequence number, so the same command twice is refused.
+        """Why ``command`` must be refused as not authentic (None: accept it).
+
+        An authentic command advances its key's sequence number, so the same command twice is
+        refused.
 
         Args:
             command: the received command.
             now_ns: the verifier's clock (press sim time) for the stamp window; None: no check.
+
+        Returns:
+            The reason for refusing the command, or None to accept it.
         """
         reason = self.check_signature(command)
         if reason is not None:

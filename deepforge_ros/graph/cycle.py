@@ -1,5 +1,7 @@
-"""Following a press's cycles from its events: which workpiece is on the press, which strokes
-and waits are done, and the strategy rows the soft sensor needs.
+"""Following a press's cycles from its events.
+
+The tracker knows which workpiece is on the press, which strokes and waits are done, and the
+strategy rows the soft sensor needs.
 
 The press announces each cycle as TRANSPORT_START, then per stroke k = 1..3 STROKE_START k,
 STROKE_END k, WAIT_END k, and finally QUENCH (or CYCLE_ABORTED at any point). The tracker
@@ -59,15 +61,20 @@ class Cycle:
 
     @property
     def ended(self) -> bool:
+        """The cycle is over: quenched or aborted."""
         return self.finished or self.aborted
 
     @property
     def waits_done_s(self) -> list[float]:
+        """The waits applied so far, wt_1..wt_j in stroke order (s)."""
         return [self.waits_s[k] for k in range(1, N + 1) if k in self.waits_s]
 
     def strategy_rows(self, upsetting_default_s: float = 0.1) -> npt.NDArray[np.float32]:
-        """(3, 3) rows (upsetting, wait, transport for stroke 1) of strokes 1..3; waits not yet
-        applied are 0 (the soft sensor only reads rows of strokes up to the one it predicts)."""
+        """(3, 3) strategy rows of strokes 1..3: upsetting, wait, transport for stroke 1 (s).
+
+        Waits not yet applied are 0 (the soft sensor only reads rows of strokes up to the one
+        it predicts); an upsetting time not yet announced is ``upsetting_default_s``.
+        """
         rows = np.zeros((N, 3), dtype=np.float32)
         for k in range(1, N + 1):
             rows[k - 1, 0] = self.upsetting_times_s.get(k, upsetting_default_s)
@@ -116,6 +123,7 @@ class CycleTracker:
         self._clock = 0
 
     def get(self, workpiece_id: str) -> Cycle | None:
+        """The tracked cycle of a workpiece, or None if it is not tracked."""
         return self.cycles.get(workpiece_id)
 
     @property

@@ -1,6 +1,8 @@
-"""Plain-data mirrors of the graph's messages, so the per-node logic runs without rclpy (in the
-nodes, in replay --rerun and in tests). ``deepforge_ros.nodes.convert`` maps them to and from
-the ROS messages; the field names are the messages' field names."""
+"""Plain-data mirrors of the graph's messages, so the per-node logic runs without rclpy.
+
+The logic runs so in the nodes, in replay --rerun and in tests. ``deepforge_ros.nodes.convert``
+maps them to and from the ROS messages; the field names are the messages' field names.
+"""
 
 from __future__ import annotations
 
@@ -55,6 +57,7 @@ class Event:
 
     @property
     def key(self) -> tuple[str, int, int]:
+        """(workpiece id, stroke, phase): what a redelivered duplicate has in common with it."""
         return (self.workpiece_id, self.stroke_index, int(self.phase))
 
 

@@ -33,6 +33,11 @@ class Decider:
         self.plans: dict[tuple[str, int], Plan] = {}
 
     def on_event(self, event: Event) -> list[Command]:
+        """Take a press event; returns the commands of the decisions it completes (0 or 1).
+
+        An event the cycle tracker refuses (a duplicate, one out of order, a time that is not
+        one) is ignored with a warning.
+        """
         try:
             self.tracker.on_event(event)
         except EventRejectedError as error:
@@ -41,6 +46,11 @@ class Decider:
         return self._ready(event.workpiece_id)
 
     def on_contour(self, contour: Contour) -> list[Command]:
+        """Take a contour; returns the commands of the decisions it completes (0 or 1).
+
+        A contour with an index outside 0..2 or a duplicate is ignored, and a malformed one is
+        kept as lost, each with a warning.
+        """
         if not 0 <= contour.contour_index < layout.N_STROKES:
             self.warnings.append(f"{contour.workpiece_id}: contour index "
                                  f"{contour.contour_index} outside 0..{layout.N_STROKES - 1}")
@@ -90,6 +100,11 @@ class Decider:
         return [self.command(plan, known[k - 1].stamp_ns, workpiece_id)]
 
     def command(self, plan: Plan, stamp_ns: int, workpiece_id: str) -> Command:
+        """Build the wait-time command of a plan, stamped ``stamp_ns``.
+
+        It carries the wait to apply now, the rest of the plan and its prediction; non-finite
+        numbers are sent as NaN.
+        """
         def num(value: float) -> float:
             return float(value) if math.isfinite(value) else float("nan")
 
@@ -104,5 +119,6 @@ class Decider:
             model_id=self.model_id, fallback=bool(plan.fallback), detail=plan.status)
 
     def drain_warnings(self) -> list[str]:
+        """Return the warnings collected since the last call and forget them."""
         out, self.warnings = self.warnings, []
         return out

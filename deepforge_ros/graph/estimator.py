@@ -49,11 +49,17 @@ NS = 1_000_000_000
 
 
 class Predictor(Protocol):
+    """What the estimator needs of a soft sensor (``deepforge_ros.model.SoftSensor``)."""
+
     @property
-    def model_id(self) -> str: ...
+    def model_id(self) -> str:
+        """The model's id, recorded with every state estimate."""
+        ...
 
     def predict(self, contours_c: npt.ArrayLike, strategy_rows: npt.ArrayLike
-                ) -> npt.NDArray[np.float32]: ...
+                ) -> npt.NDArray[np.float32]:
+        """Predict (B, 6, 21, 11) states from (B, 3, 32) contours (C) and (B, 3, 3) rows (s)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -68,8 +74,10 @@ class EstimatorSettings:
 
 
 def trained_contour_range(predictor: object) -> tuple[float, float] | None:
-    """(lowest, highest) contour value the predictor's model was trained on, from its
-    checkpoint's normalization (None when the predictor has none)."""
+    """(lowest, highest) contour value (C) the predictor's model was trained on.
+
+    It is read from the checkpoint's normalization; None when the predictor has none.
+    """
     norm = getattr(predictor, "normalization", None)
     lo, hi = getattr(norm, "contour_lo", None), getattr(norm, "contour_hi", None)
     if lo is None or hi is None:
@@ -115,8 +123,10 @@ class Estimator:
         return self.last_event_ns, "the press's newest event"
 
     def _purge(self, clock_ns: int | None) -> None:
-        """Drop buffered frames that the current reference shows to be implausible (a frame
-        that came before there was any reference)."""
+        """Drop buffered frames that the current reference shows to be implausible.
+
+        Such a frame came before there was any reference.
+        """
         reference, name = self._reference(clock_ns)
         if reference is None:
             return
@@ -212,8 +222,11 @@ class Estimator:
 
     # ------------------------------------------------------------------ work
     def _superseded(self, event: Event) -> bool:
-        """A stroke start whose contour can no longer serve a decision: its cycle has ended
-        or its wait is over (events replayed from a publisher's history after a restart)."""
+        """Whether a stroke start's contour can no longer serve a decision.
+
+        Its cycle has ended or its wait is over (events replayed from a publisher's history
+        after a restart).
+        """
         cycle = self.tracker.get(event.workpiece_id)
         if cycle is None or cycle.finished or cycle.aborted:
             return True
@@ -288,5 +301,6 @@ class Estimator:
                       self.predictor.model_id, state.astype(np.float32), elapsed_ms)
 
     def drain_warnings(self) -> list[str]:
+        """Return the warnings collected since the last call and forget them."""
         out, self.warnings = self.warnings, []
         return out

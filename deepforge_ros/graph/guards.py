@@ -113,8 +113,11 @@ class ContourLimits:
 
 
 def _valley(values: npt.NDArray[np.float64]) -> tuple[float, int]:
-    """Depth and index of the deepest valley: the most a point lies below both the highest
-    point before it and the highest point after it (0 for a unimodal profile)."""
+    """Depth and index of a profile's deepest valley (0 deep for a unimodal profile).
+
+    A point's depth is the most it lies below both the highest point before it and the highest
+    point after it.
+    """
     before = np.maximum.accumulate(values)
     after = np.maximum.accumulate(values[::-1])[::-1]
     depth = np.minimum(before, after) - values
@@ -167,9 +170,11 @@ def contour_problem(contour_c: npt.ArrayLike, limits: ContourLimits,
 
 def background_problem(temperature_c: npt.NDArray[np.floating], limits: ContourLimits
                        ) -> str | None:
-    """Why a frame's background is implausible for a forging cell, or None: its coldest
-    ``background_fraction`` of pixels must read at most ``background_max_c`` (a wrong
-    raw_offset shifts the whole scene, the room around the part included)."""
+    """Why a frame's background is implausible for a forging cell, or None if it is plausible.
+
+    Its coldest ``background_fraction`` of pixels must read at most ``background_max_c`` (a
+    wrong raw_offset shifts the whole scene, the room around the part included).
+    """
     finite = np.asarray(temperature_c, dtype=np.float32).ravel()
     finite = finite[np.isfinite(finite)]
     if finite.size == 0:

@@ -74,6 +74,7 @@ class CommandGate:
         self._plan: dict[int, float] = {}  # provisional waits from the latest accepted command
 
     def new_workpiece(self, workpiece_id: str) -> None:
+        """A new part is on the press: forget the previous part's wait and plan."""
         self.workpiece_id = workpiece_id
         self.stroke_index = 0
         self.wait = None
@@ -96,8 +97,13 @@ class CommandGate:
         return self.wait
 
     def force_wait(self, wait_time_s: float, reason: str) -> WaitPlan:
-        """The cell itself fixes the running wait (a disturbance the controller must live with);
-        commands for it are still checked and their plan kept for later waits."""
+        """Fix the running wait from the cell itself: a disturbance the controller must live with.
+
+        Commands for it are still checked and their plan kept for later waits.
+
+        Raises:
+            RuntimeError: no wait is running.
+        """
         if self.wait is None:
             raise RuntimeError("force_wait() outside a wait")
         self.wait = WaitPlan(self.workpiece_id, self.wait.stroke_index, float(wait_time_s),
@@ -105,8 +111,12 @@ class CommandGate:
         return self.wait
 
     def check(self, command: Command, elapsed_s: float | None) -> str | None:
-        """Why ``command`` must be rejected (None = acceptable). ``elapsed_s``: time since the
-        current wait began, None before it began."""
+        """Why ``command`` must be rejected (None = acceptable).
+
+        Args:
+            command: the received command.
+            elapsed_s: time since the current wait began, None before it began.
+        """
         lim = self.limits
         if command.workpiece_id != self.workpiece_id:
             return (f"command for workpiece {command.workpiece_id!r}, the press holds "
@@ -140,8 +150,10 @@ class CommandGate:
         return self.verifier is not None
 
     def authenticate(self, command: Command, now_ns: int | None = None) -> str | None:
-        """Why ``command`` is not the trusted controller's (None: it is, or no keys are
-        configured). Accepting it uses up its sequence number."""
+        """Why ``command`` is not the trusted controller's (None: it is, or no keys are set).
+
+        Accepting it uses up its sequence number.
+        """
         if self.verifier is None:
             return None
         reason = self.verifier.verify(command, now_ns)
@@ -149,8 +161,16 @@ class CommandGate:
 
     def offer(self, command: Command, elapsed_s: float | None, now_ns: int | None = None
               ) -> str | None:
-        """Apply ``command`` if authentic and acceptable; returns the rejection reason, or
-        None. ``now_ns``: the press's clock, for the stamp window of signed commands."""
+        """Apply ``command`` if it is authentic and acceptable.
+
+        Args:
+            command: the received command.
+            elapsed_s: time since the current wait began, None before it began.
+            now_ns: the press's clock, for the stamp window of signed commands.
+
+        Returns:
+            The rejection reason, or None when the command was applied.
+        """
         reason = self.authenticate(command, now_ns) or self.check(command, elapsed_s)
         if reason is not None:
             return reason
@@ -171,9 +191,12 @@ def is_authentication_failure(reason: str | None) -> bool:
 
 
 def wait_end_detail(source: str, rejections: Sequence[str]) -> str:
-    """The detail of a ``WAIT_END`` event: ``source`` (the press's own words) and the reasons
-    of the commands rejected since the last such event, as a JSON list after
-    ``REJECTED_MARK`` (at most ``MAX_REJECTIONS_RECORDED``, then a count of the rest)."""
+    """The detail of a ``WAIT_END`` event: where the wait came from, and rejected commands.
+
+    ``source`` is the press's own words; the reasons of the commands rejected since the last
+    such event follow as a JSON list after ``REJECTED_MARK`` (at most
+    ``MAX_REJECTIONS_RECORDED``, then a count of the rest).
+    """
     if not rejections:
         return source
     kept = [r[:300] for r in rejections[:MAX_REJECTIONS_RECORDED]]
@@ -183,8 +206,10 @@ def wait_end_detail(source: str, rejections: Sequence[str]) -> str:
 
 
 def parse_wait_end_detail(detail: str) -> tuple[str, list[str]]:
-    """(source, rejection reasons) of a detail written by ``wait_end_detail``; the source
-    part comes first and is the press's own text, so the first mark is the press's."""
+    """Split a detail written by ``wait_end_detail`` into (source, rejection reasons).
+
+    The source part comes first and is the press's own text, so the first mark is the press's.
+    """
     head, mark, tail = detail.partition(REJECTED_MARK)
     if not mark:
         return detail, []

@@ -93,8 +93,11 @@ def topic_by_name(name: str) -> Topic:
 
 
 def split_name(name: str) -> tuple[str, str] | None:
-    """(namespace, contract name) of an absolute topic name, e.g. ('/press1', 'press/events')
-    or ('', '/clock'); None for a topic outside the contract. Longest names match first."""
+    """Split an absolute topic name into (namespace, contract name).
+
+    For example ('/press1', 'press/events') or ('', '/clock'); None for a topic outside the
+    contract. Longest names match first.
+    """
     for topic in sorted(TOPICS, key=lambda t: len(t.name), reverse=True):
         if topic.name.startswith("/"):
             if name == topic.name:
