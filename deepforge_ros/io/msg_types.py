@@ -1,5 +1,7 @@
-"""The generated Python class of a message type named ``pkg/msg/Type`` (rclpy needs the class
-for a publisher or subscription, even one that moves raw CDR bytes)."""
+"""The generated Python class of a message type named ``pkg/msg/Type``.
+
+rclpy needs the class for a publisher or subscription, even one that moves raw CDR bytes.
+"""
 
 from __future__ import annotations
 

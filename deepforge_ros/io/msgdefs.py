@@ -81,8 +81,11 @@ def field_spelling(type_name: str) -> str:
 def full_definition(
     type_name: str, read: Callable[[str], str] = lambda t: find_msg_file(t).read_text()
 ) -> str:
-    """The complete ``ros2msg`` definition of a type: its text, then every dependency once,
-    each after a ``MSG: pkg/Type`` header (``field_spelling``)."""
+    """The complete ``ros2msg`` definition of a type, as MCAP schemas hold it.
+
+    Its text comes first, then every dependency once, each after a ``MSG: pkg/Type`` header
+    (``field_spelling``).
+    """
     root = normalize_type_name(type_name)
     texts: dict[str, str] = {}
     pending = [root]

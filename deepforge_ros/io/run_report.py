@@ -1,6 +1,8 @@
-"""What happened in a recorded run, read back from its bag: per press (namespace) and cycle,
-the waits commanded and applied, the soft sensor's fields against the plant's ground truth, the
-part's verdict on the true final field, and the latencies seen by the recorder.
+"""What happened in a recorded run, read back from its bag.
+
+Per press (namespace) and cycle: the waits commanded and applied, the soft sensor's fields
+against the plant's ground truth, the part's verdict on the true final field, and the latencies
+seen by the recorder.
 
 Latency here is the recorder's receive time of the command for wait k minus that of the
 STROKE_START k event: event delivery, contour extraction, the MPC's solve and the command's
@@ -34,6 +36,13 @@ NS = 1_000_000_000
 
 @dataclass
 class CycleReport:
+    """What a run's messages tell about one cycle, per stroke k (1..3).
+
+    The applied waits, whether each was the press's default and its source (the WAIT_END
+    detail), the controller's commands and their latencies, the soft sensor's fields and the
+    plant's true ones, and how the cycle ended.
+    """
+
     workpiece_id: str
     scenario: str = ""
     applied_waits_s: dict[int, float] = field(default_factory=dict)
@@ -48,6 +57,11 @@ class CycleReport:
     aborted: bool = False
 
     def summary(self, spec: PartSpec) -> dict[str, Any]:
+        """JSON-ready row of the report: waits, commands, latencies, verdict and sensor errors.
+
+        The verdict (``spec_met``, ``violating_nodes``) is on the true final field, and the
+        soft sensor's mean absolute error per channel on each stroke with ground truth.
+        """
         final_true = self.truth.get(layout.N_STROKES)
         final_pred = self.predicted.get(layout.N_STROKES)
         n = layout.N_STROKES
@@ -88,6 +102,8 @@ class CycleReport:
 
 @dataclass
 class PressReport:
+    """One press's part of a run: its cycles, message counts per topic and command audit."""
+
     namespace: str
     cycles: dict[str, CycleReport] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
@@ -245,8 +261,9 @@ def wait_source(cycle: CycleReport, k: int) -> str:
 
 
 def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None = None) -> Any:
-    """Per cycle (one row each): true final grain size, the soft sensor's estimate, their
-    difference, and the waits applied with their source and the MPC's command.
+    """Plot a run, one row per cycle: the true final grain size, the estimate, their difference.
+
+    Each row also gives the waits applied with their source and the MPC's command.
 
     Every grain image is on the one fixed scale of ``deepforge_ros.grain_map`` (shared by all
     rows), with field A dashed, an ``x`` on nodes of A above the limit and the limit on the

@@ -1,5 +1,7 @@
-"""The bag's exceptions: what callers catch, and the internal marker of a record that does not
-hold what it declares."""
+"""The bag's exceptions.
+
+What callers catch, and the internal marker of a record that does not hold what it declares.
+"""
 
 from __future__ import annotations
 
@@ -18,9 +20,12 @@ class BagError(Exception):
 
 
 class BagWriteError(BagError):
-    """The bag could not be written further (a full disk, an I/O error). The writer has
-    sealed what was on disk (a summary that counts only that, marked incomplete with the
-    reason) and is closed; ``summary`` is the bag as read back (None if it could not be)."""
+    """The bag could not be written further (a full disk, an I/O error).
+
+    The writer has sealed what was on disk (a summary that counts only that, marked incomplete
+    with the reason) and is closed; ``summary`` is the bag as read back (None if it could not
+    be).
+    """
 
     def __init__(self, message: str, summary: BagSummary | None) -> None:
         super().__init__(message)

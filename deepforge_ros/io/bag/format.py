@@ -1,5 +1,8 @@
-"""The MCAP layout rosbag2 writes, as constants (profile, encodings, metadata names, the writer's
-defaults), the reader's limits on declared sizes, and the record primitives both sides use."""
+"""The MCAP layout rosbag2 writes, the reader's limits, and the record primitives.
+
+The layout is given as constants (profile, encodings, metadata names, the writer's defaults);
+the limits bound the sizes a file declares; the record primitives are what both sides use.
+"""
 
 from __future__ import annotations
 
@@ -102,8 +105,10 @@ def _stream(body: bytes | memoryview) -> ReadDataStream:
 
 
 def _decompress(compression: str, data: memoryview, size: int) -> bytes:
-    """The records of a chunk, decompressed with an output cap of their declared ``size``
-    (a frame that expands beyond it is refused after ``size + 1`` bytes, never held whole)."""
+    """The records of a chunk, decompressed with an output cap of their declared ``size``.
+
+    A frame that expands beyond it is refused after ``size + 1`` bytes, never held whole.
+    """
     if compression == "":
         out = bytes(data)
     elif compression == "zstd":

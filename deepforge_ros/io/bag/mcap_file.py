@@ -1,5 +1,8 @@
-"""One MCAP file read with bounded memory: its summary when the writer finished it, else a scan
-of its records; chunks decompressed with a cap and checked against their CRC and index."""
+"""One MCAP file read with bounded memory.
+
+The reader uses its summary when the writer finished it, else a scan of its records; chunks are
+decompressed with a cap and checked against their CRC and index.
+"""
 
 from __future__ import annotations
 
@@ -40,9 +43,12 @@ from deepforge_ros.io.bag.summary import _ChunkRef
 
 
 class _McapFile:
-    """One MCAP file: its summary when the writer finished it, else a scan of its records up to
-    the last complete one. Every size the file declares is checked against the reader's
-    limits and the file's own size before it is read."""
+    """One MCAP file, read from its summary or, without one, by a scan of its records.
+
+    The summary is there when the writer finished the file; the scan goes up to the last
+    complete record. Every size the file declares is checked against the reader's limits and
+    the file's own size before it is read.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -230,10 +236,13 @@ class _McapFile:
         self.end_ns = t if self.end_ns is None else max(self.end_ns, t)
 
     def _scan(self) -> None:
-        """Walk the records from the header on; stop at the data section's end, the footer, or
-        the first record that does not fit in the file (a write cut off by a kill). A file that
-        ends without a footer, even between two records, was cut off too. A chunk that fails
-        its checks is skipped (a problem), the scan goes on after it."""
+        """Walk the records from the header on, up to the end of what was written.
+
+        The walk stops at the data section's end, the footer, or the first record that does
+        not fit in the file (a write cut off by a kill). A file that ends without a footer,
+        even between two records, was cut off too. A chunk that fails its checks is skipped (a
+        problem), the scan goes on after it.
+        """
         offset = self.header_end
         while True:
             if offset + 9 > self.size:
@@ -313,8 +322,9 @@ class _McapFile:
         ref.channels = frozenset(channels)
 
     def chunk_records(self, ref: _ChunkRef) -> list[Any]:
-        """The records inside one chunk, decompressed with a cap, checked against the chunk's
-        CRC and its message index.
+        """The records inside one chunk, decompressed with a cap.
+
+        They are checked against the chunk's CRC and its message index.
 
         Raises:
             BagError: one line naming the chunk and what is wrong with it.
@@ -387,8 +397,10 @@ class _McapFile:
         return records
 
     def _check_message_index(self, ref: _ChunkRef, found: dict[int, int]) -> None:
-        """The offsets the chunk's message index lists must be the messages its records hold:
-        a record whose length was changed to cover the next messages hides them otherwise."""
+        """Check that the offsets the chunk's message index lists are the messages it holds.
+
+        Otherwise a record whose length was changed to cover the next messages hides them.
+        """
         start = ref.offset + ref.length
         if ref.index_length > MAX_RECORD_BYTES or start + ref.index_length > self.size:
             raise _CorruptError(f"its message index declares {ref.index_length} bytes")
@@ -414,9 +426,14 @@ class _McapFile:
                            ) from None
 
     def verify(self) -> tuple[int, int, int, int, int, list[str]]:
-        """Read every chunk and loose message (CRCs, indexes, sizes) and compare the counts
-        with the statistics; check the data-section and summary CRCs the writer recorded.
-        Returns (chunks, messages, chunk CRCs, data CRCs, summary CRCs checked, problems)."""
+        """Read every chunk and loose message and check the file against what it declares.
+
+        The chunks' CRCs, indexes and sizes are checked, the counts compared with the
+        statistics, and the data-section and summary CRCs the writer recorded checked.
+
+        Returns:
+            (chunks, messages, chunk CRCs, data CRCs, summary CRCs checked, problems).
+        """
         problems: list[str] = []
         messages: dict[int, int] = {}
         chunk_crcs = data_crcs = summary_crcs = 0

@@ -10,8 +10,10 @@ from deepforge_ros.io.bag.format import DEFAULT_BAG_ROOT
 
 
 def new_run_id(now: datetime | None = None) -> str:
-    """A run id: UTC timestamp plus 4 random hex digits, e.g. ``20261213T071500Z-3f2a``
-    (sorts by time; two recorders started in the same second still differ)."""
+    """A new run id: UTC timestamp plus 4 random hex digits, e.g. ``20261213T071500Z-3f2a``.
+
+    Run ids sort by time; two recorders started in the same second still differ.
+    """
     stamp = (now or datetime.now(UTC)).astimezone(UTC).strftime("%Y%m%dT%H%M%SZ")
     return f"{stamp}-{secrets.token_hex(2)}"
 

@@ -1,5 +1,7 @@
-"""QoS as rosbag2 records it (``offered_qos_profiles``, metadata version 9, and version 8's
-enums) and the QoS to offer when playing a topic back."""
+"""QoS as rosbag2 records it, and the QoS to offer when playing a topic back.
+
+rosbag2 records it as ``offered_qos_profiles`` (metadata version 9, and version 8's enums).
+"""
 
 from __future__ import annotations
 
@@ -21,11 +23,14 @@ def _duration(seconds: float | None) -> dict[str, int]:
 
 
 def offered_qos_profile(spec: QosSpec) -> dict[str, Any]:
-    """One entry of rosbag2's ``offered_qos_profiles`` (metadata version 9: policies as strings,
-    durations as ``{sec, nsec}``) for a publisher offering the contract QoS ``spec``.
+    """One entry of rosbag2's ``offered_qos_profiles`` for a publisher offering ``spec``.
+
+    The entry is in metadata version 9's form: policies as strings, durations as
+    ``{sec, nsec}``; ``spec`` is the contract QoS.
 
     rosbag2 records what discovery reports, where history and depth are unknown; the contract
-    knows them, so they are written (``keep_last`` and the depth), which rosbag2 reads back."""
+    knows them, so they are written (``keep_last`` and the depth), which rosbag2 reads back.
+    """
     return {
         "history": "keep_last",
         "depth": spec.depth,
@@ -52,8 +57,10 @@ _V8_ENUMS = {
 
 
 def parse_offered_qos_profiles(text: str | list[Any] | None) -> tuple[dict[str, Any], ...]:
-    """The profiles of a channel's ``offered_qos_profiles`` (YAML text, or already parsed),
-    with the policies as version 9 strings whatever version wrote them."""
+    """The profiles of a channel's ``offered_qos_profiles`` (YAML text, or already parsed).
+
+    The policies come out as version 9 strings whatever version wrote them.
+    """
     if not text:
         return ()
     try:
@@ -76,9 +83,12 @@ def parse_offered_qos_profiles(text: str | list[Any] | None) -> tuple[dict[str, 
 
 def qos_spec_from_profiles(profiles: Sequence[Mapping[str, Any]],
                            default_depth: int = 10) -> QosSpec:
-    """The QoS to offer when playing a topic back: the first recorded profile (rosbag2 does the
-    same when all publishers offered the same), unknown history -> keep_last ``default_depth``,
-    unknown or system-default policies -> reliable / volatile."""
+    """The QoS to offer when playing a topic back, from its recorded profiles.
+
+    It is the first recorded profile (rosbag2 does the same when all publishers offered the
+    same), with unknown history -> keep_last ``default_depth`` and unknown or system-default
+    policies -> reliable / volatile.
+    """
     if not profiles:
         return QosSpec("reliable", "volatile", default_depth)
     first = profiles[0]

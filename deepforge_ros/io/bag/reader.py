@@ -1,5 +1,7 @@
-"""``BagReader``: a bag directory (``metadata.yaml`` and its files) or one ``.mcap`` file, its
-summary, its messages in log-time order and ``verify``."""
+"""``BagReader``: reads a bag directory (``metadata.yaml`` and its files) or one ``.mcap`` file.
+
+It gives the bag's summary, its messages in log-time order and ``verify``.
+"""
 
 from __future__ import annotations
 
@@ -34,8 +36,10 @@ from deepforge_ros.io.bag.summary import (
 
 
 class BagReader:
-    """Reads a bag directory (``metadata.yaml`` + its files, or its ``.mcap`` files when the
-    recorder never wrote ``metadata.yaml``) or a single ``.mcap`` file.
+    """Reads a bag directory or a single ``.mcap`` file.
+
+    A directory holds ``metadata.yaml`` and its files, or only its ``.mcap`` files when the
+    recorder never wrote ``metadata.yaml``.
 
     ``messages()`` yields ``BagMessage``s in log-time order (ties in file order), optionally for
     some topics only; ``summary`` describes the bag. A file the writer did not finish is read
@@ -205,10 +209,13 @@ class BagReader:
                              item.log_time, item.publish_time)
 
     def verify(self) -> VerifyReport:
-        """Read every chunk and message of every file: chunk CRCs, message indexes, declared
-        sizes, data-section and summary CRCs where the writer recorded them, and the counts
-        against the statistics and ``metadata.yaml``. Never raises for corrupt content: every
-        finding is one line in ``problems``."""
+        """Read every chunk and message of every file and check them.
+
+        The checks: chunk CRCs, message indexes, declared sizes, data-section and summary CRCs
+        where the writer recorded them, and the counts against the statistics and
+        ``metadata.yaml``. Never raises for corrupt content: every finding is one line in
+        ``problems``.
+        """
         totals = [0, 0, 0, 0, 0]
         problems = list(self.summary.problems)
         for file in self._files:
@@ -220,6 +227,7 @@ class BagReader:
                             tuple(problems))
 
     def close(self) -> None:
+        """Close the bag's files."""
         for file in self._files:
             file.close()
 

@@ -1,5 +1,7 @@
-"""What a bag holds, as the reader reports it: messages, topics, the bag's summary, the chunks
-of a file and what ``verify`` checked."""
+"""What a bag holds, as the reader reports it.
+
+Messages, topics, the bag's summary, the chunks of a file and what ``verify`` checked.
+"""
 
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ class TopicSummary:
         return qos_spec_from_profiles(self.offered_qos_profiles)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready, with the fields ``ros2 bag info`` shows."""
         return {"name": self.name, "type": self.type, "message_count": self.message_count,
                 "serialization_format": self.serialization_format,
                 "offered_qos_profiles": list(self.offered_qos_profiles),
@@ -55,7 +58,8 @@ class BagSummary:
     ``notes`` describe a bag read as found (not finalized, cut off by a kill); ``problems``
     are corruption (a chunk that fails its CRC or its index, a declared size over the
     reader's limits, counts that disagree): each says what was skipped. ``incomplete`` is the
-    writer's own reason when it had to stop early (a full disk), "" otherwise."""
+    writer's own reason when it had to stop early (a full disk), "" otherwise.
+    """
 
     path: Path
     files: tuple[Path, ...]
@@ -79,15 +83,22 @@ class BagSummary:
 
     @property
     def duration_ns(self) -> int:
+        """Last minus first log time (ns); 0 for a bag without messages."""
         return self.end_ns - self.start_ns if self.message_count else 0
 
     def topic(self, name: str) -> TopicSummary:
+        """The recorded topic of that name.
+
+        Raises:
+            KeyError: the bag has no such topic.
+        """
         for topic in self.topics:
             if topic.name == name:
                 return topic
         raise KeyError(f"{name} is not a topic of {self.path}")
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: every field, the topics included (``deepforge bag-info --json``)."""
         return {
             "path": str(self.path), "files": [str(f) for f in self.files],
             "storage_identifier": self.storage_identifier, "profile": self.profile,
@@ -140,4 +151,5 @@ class VerifyReport:
 
     @property
     def ok(self) -> bool:
+        """Whether the verification found no problem."""
         return not self.problems

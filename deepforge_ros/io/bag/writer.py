@@ -67,9 +67,11 @@ class _TopicState:
 
 
 class BagWriter:
-    """Writes one rosbag2-compatible bag directory: ``<directory>/<name>_0.mcap`` and, on
-    ``close``, ``metadata.yaml``. Thread-safe (one lock); messages go in with their own log
-    time (receive time, ns) and should come in log-time order, as a recorder produces them.
+    """Writes one rosbag2-compatible bag directory.
+
+    The directory holds ``<directory>/<name>_0.mcap`` and, on ``close``, ``metadata.yaml``.
+    Thread-safe (one lock); messages go in with their own log time (receive time, ns) and
+    should come in log-time order, as a recorder produces them.
 
     On a full disk (ENOSPC, EDQUOT) or an I/O error the writer stops: it cuts the record it
     could not finish, frees the space it held back (``reserve_bytes``, a file in the bag
@@ -131,8 +133,21 @@ class BagWriter:
 
     def add_topic(self, name: str, type_name: str, qos: QosSpec | Sequence[Mapping[str, Any]],
                   type_description_hash: str | None = None) -> None:
-        """Register a topic (absolute name) before its first message; again with the same type
-        is a no-op. ``qos``: the contract QoS its publishers offer, or rosbag2 profiles."""
+        """Register a topic (absolute name) before its first message.
+
+        Registering it again with the same type is a no-op.
+
+        Args:
+            name: the absolute topic name.
+            type_name: its message type, e.g. ``deepforge_msgs/msg/PressEvent``.
+            qos: the contract QoS its publishers offer, or rosbag2 profiles.
+            type_description_hash: the type's RIHS01 hash; None: from the installed type
+                description (empty when there is none).
+
+        Raises:
+            BagError: the topic is already recorded with another type.
+            BagWriteError: the disk filled up (the writer stops, as in ``write``).
+        """
         type_name = normalize_type_name(type_name)
         with self._lock:
             self._check_open()
@@ -202,8 +217,9 @@ class BagWriter:
                 self._chunks_closed_by_time += 1
 
     def flush_if_due(self) -> bool:
-        """Close the open chunk if its oldest message is ``flush_period_s`` old (call this
-        periodically, so that a quiet topic does not keep messages in memory).
+        """Close the open chunk if its oldest message is ``flush_period_s`` old.
+
+        Call this periodically, so that a quiet topic does not keep messages in memory.
 
         Raises:
             BagWriteError: as ``write``.
@@ -256,6 +272,7 @@ class BagWriter:
 
     @property
     def chunks_closed_by_time(self) -> int:
+        """How many chunks ``flush_if_due`` closed because their oldest message was too old."""
         return self._chunks_closed_by_time
 
     def topic_counts(self) -> dict[str, tuple[int, int]]:
@@ -265,6 +282,7 @@ class BagWriter:
 
     @property
     def closed(self) -> bool:
+        """Whether the writer takes no more messages: closed, or stopped by a failure."""
         return self._closed is not None or bool(self._failure)
 
     @property
@@ -276,9 +294,13 @@ class BagWriter:
 
     def bag_metadata(self, counts: Mapping[int, int] | None = None,
                      span_ns: tuple[int, int] | None = None) -> dict[str, Any]:
-        """The bag's rosbag2 metadata (the content of ``rosbag2_bagfile_information``);
-        ``counts`` (per channel id) and ``span_ns`` (first, last log time) replace what was
-        written when only part of it reached the disk."""
+        """The bag's rosbag2 metadata (the content of ``rosbag2_bagfile_information``).
+
+        Args:
+            counts: messages per channel id, replacing what was written when only part of it
+                reached the disk.
+            span_ns: (first, last) log time, likewise.
+        """
         if span_ns is None:
             start = self._start_ns or 0
             duration = (self._end_ns - start) if self._end_ns is not None else 0
@@ -315,8 +337,10 @@ class BagWriter:
         }
 
     def close(self) -> BagSummary:
-        """Finish the file (last chunk, ``rosbag2`` metadata record, summary with statistics,
-        footer), write ``metadata.yaml`` and return the bag's summary as read back. Idempotent.
+        """Finish the file, write ``metadata.yaml`` and return the bag's summary as read back.
+
+        Finishing writes the last chunk, the ``rosbag2`` metadata record, the summary with
+        statistics and the footer. Idempotent.
 
         Raises:
             BagWriteError: the disk filled up while closing (the bag is sealed as on failure).
@@ -355,8 +379,11 @@ class BagWriter:
     # a full disk
 
     def _abort(self, error: OSError, doing: str) -> BagWriteError:
-        """Stop writing after ``error``: seal the file as it is on disk, write metadata.yaml,
-        close. Returns the error to raise (the reason is also in the bag)."""
+        """Stop writing after ``error``: seal the file as it is on disk, write metadata.yaml.
+
+        The writer is closed afterwards. Returns the error to raise (the reason is also in the
+        bag).
+        """
         self._failure = (f"recording stopped while {doing}: {describe_os_error(error)}; the "
                          "bag holds the messages written before")
         self._pending, self._oldest_pending = 0, None
@@ -406,9 +433,12 @@ class BagWriter:
         return self.bag_metadata(dict(on_disk.counts), span)
 
     def _write_ending(self, on_disk: _McapFile, metadata: Mapping[str, Any]) -> None:
-        """Write the ending of the file from what is on disk: the ``rosbag2`` metadata record,
-        DataEnd with the data section's CRC, a summary (schemas, channels, statistics, chunk
-        indexes, metadata index) that counts only the messages on disk, footer and magic."""
+        """Write the ending of the file from what is on disk.
+
+        The ending is the ``rosbag2`` metadata record, DataEnd with the data section's CRC, a
+        summary (schemas, channels, statistics, chunk indexes, metadata index) that counts only
+        the messages on disk, footer and magic.
+        """
         counts = dict(on_disk.counts)
         position = self._file.position
         crc = 0

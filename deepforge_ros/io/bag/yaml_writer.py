@@ -58,6 +58,8 @@ def _yaml_lines(value: Any, indent: int) -> list[str]:
 
 
 def dump_yaml(value: Any) -> str:
-    """Block-style YAML as yaml-cpp emits it (two-space indents, sequences indented under their
-    key), so the files read like rosbag2's own."""
+    """Block-style YAML as yaml-cpp emits it, so the files read like rosbag2's own.
+
+    Indents are two spaces, and sequences are indented under their key.
+    """
     return "\n".join(_yaml_lines(value, 0)) + "\n"
