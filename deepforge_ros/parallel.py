@@ -80,8 +80,10 @@ def check_scheduler_address(address: str) -> str:
 @contextmanager
 def cluster(workers: int = 2, scheduler: str | None = None,
             connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
-    """A ``dask.distributed.Client``: on a new LocalCluster of ``workers`` processes (closed at
-    the end), or on the running scheduler at ``scheduler``.
+    """A ``dask.distributed.Client`` on a new local cluster or on a running scheduler.
+
+    The LocalCluster has ``workers`` processes and is closed at the end; with ``scheduler``
+    the client connects to the scheduler running there.
 
     Args:
         workers: worker processes of the local cluster (ignored with ``scheduler``).
@@ -123,8 +125,11 @@ def cluster(workers: int = 2, scheduler: str | None = None,
 
 
 def dask_settings(path: Path = DASK_CONFIG_FILE) -> dict[str, Any]:
-    """The settings of ``path`` as dotted Dask keys (``dask.config.set`` replaces a nested
-    value whole; dotted keys change only the leaves named)."""
+    """The settings of ``path`` as dotted Dask keys.
+
+    ``dask.config.set`` replaces a nested value whole; dotted keys change only the leaves
+    named.
+    """
     import yaml
 
     def flatten(prefix: str, value: Any) -> Iterator[tuple[str, Any]]:
@@ -153,11 +158,14 @@ def run_tasks(client: Any, tasks: Sequence[Task], on_result: Callable[[Task, Any
         on_result: called in the caller's thread, once per task, in completion order.
         retries: re-runs of a task whose worker was lost or which raised.
         progress: a tqdm bar over the completions (weighted by ``Task.weight``).
-        desc, unit: the bar's label and unit.
-        total, initial: the bar's total and starting count (default: the tasks' weights, 0),
-            for resumed runs whose finished part was done earlier.
+        desc: the bar's label.
+        unit: the bar's unit.
+        total: the bar's total (default: the sum of the tasks' weights), for resumed runs
+            whose finished part was done earlier.
+        initial: the bar's starting count (default 0), likewise.
 
     Raises:
+        ValueError: task keys that are not unique.
         Exception: the first task that still fails after its retries (the others are
             cancelled).
     """

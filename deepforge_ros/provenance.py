@@ -29,8 +29,12 @@ def _git(*args: str, cwd: Path = _ROOT) -> str | None:
 
 
 def git_state(cwd: Path = _ROOT) -> dict[str, Any]:
-    """``commit`` (full sha or ``unknown``), ``dirty`` (bool, or None outside a repository) and
-    ``dirty_paths`` (how many entries ``git status --porcelain`` lists)."""
+    """The source tree's state: the commit and whether the tree differs from it.
+
+    Returns:
+        ``commit`` (full sha or ``unknown``), ``dirty`` (bool, or None outside a repository)
+        and ``dirty_paths`` (how many entries ``git status --porcelain`` lists).
+    """
     head = _git("rev-parse", "HEAD", cwd=cwd)
     status = _git("status", "--porcelain", cwd=cwd)
     lines = [line for line in (status or "").splitlines() if line.strip()]

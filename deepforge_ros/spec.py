@@ -118,6 +118,7 @@ class PartSpec:
 
     @property
     def n_nodes(self) -> int:
+        """Number of nodes in field A."""
         return int(self.mask.sum())
 
     def violations(self, grain_size_um: npt.NDArray[np.floating], margin: bool = False) -> int:
@@ -126,8 +127,10 @@ class PartSpec:
         return int(np.count_nonzero(grain_size_um[self.mask] > limit))
 
     def wait_cost(self, wait_times_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        """k_w * sum of the waits normalized to the Table 1 range, over the last axis: the
-        second term of the controller's cost J (and of the oracle's)."""
+        """k_w * sum of the waits normalized to the Table 1 range, over the last axis.
+
+        This is the second term of the controller's cost J (and of the oracle's).
+        """
         waits = np.asarray(wait_times_s, dtype=np.float64)
         normalized = (waits - WAIT_TIME_S.low) / (WAIT_TIME_S.high - WAIT_TIME_S.low)
         return np.asarray(self.wait_cost_weight * normalized.sum(axis=-1))

@@ -163,8 +163,11 @@ def content_checksum(arrays: dict[str, Any]) -> str:
 
 def strategy_rows(upsetting_times_s: npt.ArrayLike, wait_times_s: npt.ArrayLike,
                   transport_time_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """The soft sensor's strategy rows: (..., 3, 3) of (upsetting time, wait time, transport
-    time for stroke 1 else 0) per stroke, from (..., 3), (..., 3) and (...) arrays."""
+    """The soft sensor's strategy rows, (..., 3, 3), from the process times (s).
+
+    One row per stroke: (upsetting time, wait time, transport time for stroke 1 else 0), from
+    (..., 3) upsetting times, (..., 3) wait times and (...) transport times.
+    """
     up = np.asarray(upsetting_times_s, dtype=np.float64)
     wait = np.asarray(wait_times_s, dtype=np.float64)
     out = np.zeros((*up.shape, 3))

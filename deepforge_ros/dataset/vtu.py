@@ -163,8 +163,11 @@ def read_collection(path: Path) -> list[tuple[float, Path]]:
 
 @dataclass(frozen=True)
 class Moment:
-    """One step of a series in the importer's units: current and reference coordinates (mm),
-    cells (node ids), and the nodal fields (temperature C, displacement mm, ...)."""
+    """One step of a series in the importer's units.
+
+    It holds the current and reference coordinates (mm), the cells (node ids), and the nodal
+    fields (temperature C, displacement mm, ...).
+    """
 
     x_mm: FloatArray  # (n, 2)
     ref_mm: FloatArray  # (n, 2)
@@ -225,9 +228,12 @@ def read_moment(path: Path, settings: ImportSettings) -> Moment:
 
 def _locate(ref: FloatArray, cells: list[npt.NDArray[np.intp]], targets: FloatArray,
             tol: float, where: str) -> tuple[npt.NDArray[np.intp], FloatArray]:
-    """For every target point (reference configuration), the nodes of a cell containing it
-    and their shape-function weights: (t, 4) node ids, (t, 4) weights (triangles pad with a
-    zero weight)."""
+    """Locate every target point (reference configuration) in a cell of the mesh.
+
+    Returns:
+        The nodes of a cell containing each point and their shape-function weights: (t, 4)
+        node ids, (t, 4) weights (triangles pad with a zero weight).
+    """
     nodes = np.zeros((len(targets), 4), dtype=np.intp)
     weights = np.zeros((len(targets), 4))
     found = np.zeros(len(targets), dtype=bool)
@@ -286,8 +292,11 @@ def _quad_weights(xy: FloatArray, p: FloatArray) -> FloatArray | None:
 
 
 def _boundary_chain(moment: Moment, where: str) -> npt.NDArray[np.intp]:
-    """Boundary nodes from the bottom-outer corner material point up the side and across the
-    top to the axis (the plant's ``surface_polyline`` order), found on the mesh."""
+    """The boundary nodes of the mesh, in the plant's ``surface_polyline`` order.
+
+    The chain runs from the bottom-outer corner material point up the side and across the top
+    to the axis.
+    """
     edges: dict[tuple[int, int], int] = {}
     for block in moment.cells:
         k = int(block.shape[1])

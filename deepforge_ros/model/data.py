@@ -86,6 +86,7 @@ class Samples:
         return len(self.cycle)
 
     def subset(self, mask: BoolArray | npt.NDArray[np.intp]) -> Samples:
+        """The samples a boolean mask or an index array selects."""
         return Samples(self.contours_c[mask], self.contour_present[mask], self.rows[mask],
                        self.row_present[mask], self.targets[mask], self.cycle[mask],
                        self.k[mask])
@@ -100,8 +101,14 @@ def window(k: int) -> npt.NDArray[np.intp]:
 
 def make_samples(contours_c: FloatArray, rows: FloatArray, states: FloatArray,
                  cycle_index: npt.NDArray[np.integer]) -> Samples:
-    """All (cycle, k) samples of N cycles: (N, 4, 32) contours, (N, 3, 3) rows, (N, 3, 6, 21, 11)
-    states -> 3 N samples, ordered cycle-major."""
+    """All (cycle, k) samples of N cycles: 3 N samples, ordered cycle-major.
+
+    Args:
+        contours_c: (N, 4, 32) contours s0..s3 (C).
+        rows: (N, 3, 3) strategy rows (s).
+        states: (N, 3, 6, 21, 11) states y1..y3.
+        cycle_index: (N,) the dataset's cycle ids.
+    """
     n = len(cycle_index)
     parts: dict[str, list[Any]] = {k: [] for k in ("c", "cp", "r", "rp", "y", "cyc", "k")}
     for k in range(1, layout.N_STROKES + 1):
@@ -131,8 +138,14 @@ def make_samples(contours_c: FloatArray, rows: FloatArray, states: FloatArray,
 def split_cycles(cycle_index: npt.NDArray[np.integer], seed: int,
                  fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
                  ) -> dict[str, npt.NDArray[np.int64]]:
-    """Disjoint train/val/test sets of cycle ids (a seeded permutation; val and test get
-    round(fraction * n) cycles, at least one each when there are 3 or more cycles)."""
+    """Disjoint train/val/test sets of cycle ids, from a seeded permutation.
+
+    Val and test get round(fraction * n) cycles, at least one each when there are 3 or more
+    cycles.
+
+    Raises:
+        ValueError: ``fractions`` are not three non-negative numbers summing to 1.
+    """
     if len(fractions) != 3 or min(fractions) < 0 or not np.isclose(sum(fractions), 1.0):
         raise ValueError(f"fractions must be three non-negative numbers summing to 1: {fractions}")
     cycles = np.unique(np.asarray(cycle_index, dtype=np.int64))
@@ -194,8 +207,10 @@ class Normalization:
 
     def lo_and_scale(self, group: Literal["contour", "strategy", "output"]
                      ) -> tuple[FloatArray, FloatArray]:
-        """float32 (lo, scale) of a group: normalized = (physical - lo) / scale; a range
-        narrower than 1e-6 (a constant channel) keeps scale 1."""
+        """float32 (lo, scale) of a group: normalized = (physical - lo) / scale.
+
+        A range narrower than 1e-6 (a constant channel) keeps scale 1.
+        """
         lo = getattr(self, group + "_lo")
         span = getattr(self, group + "_hi") - lo
         return lo, np.asarray(np.where(span > _MIN_SCALE, span, 1.0), dtype=np.float32)
@@ -219,8 +234,10 @@ class Normalization:
         return torch.where(present[:, :, None], norm, torch.zeros((), dtype=norm.dtype))
 
     def strategy(self, rows: torch.Tensor, row_present: torch.Tensor) -> torch.Tensor:
-        """(B, 3, 3) physical rows -> normalized (B, 9); absent rows and non-stroke-1
-        transport are 0."""
+        """(B, 3, 3) physical rows -> normalized (B, 9).
+
+        Absent rows and the transport time of rows other than stroke 1's are 0.
+        """
         norm = (rows - self._tensor("strategy:lo")) / self._tensor("strategy:scale")
         valid = row_present[:, :, None].expand_as(norm).clone()
         valid[:, :, 2] = stroke_one_mask(row_present)
@@ -245,6 +262,7 @@ class Normalization:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Normalization:
+        """Rebuild the ranges from ``to_dict``'s output (a checkpoint's)."""
         def array(name: str) -> FloatArray:
             value = data[name]
             value = value.numpy() if isinstance(value, torch.Tensor) else value
@@ -292,6 +310,7 @@ class TensorSet:
 
 
 def to_tensors(samples: Samples, norm: Normalization) -> TensorSet:
+    """Normalize a split's samples once into contiguous tensors for batching."""
     present = torch.from_numpy(np.ascontiguousarray(samples.contour_present))
     row_present = torch.from_numpy(np.ascontiguousarray(samples.row_present))
     return TensorSet(

@@ -94,6 +94,7 @@ class TrainSettings:
         return (weights / weights.mean())[:, None, None]
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain types only (stored in the checkpoint's training record)."""
         out = asdict(self)
         out["fractions"] = list(self.fractions)
         out["loss_weights"] = list(self.loss_weights)
@@ -123,6 +124,7 @@ class TrainResult:
 
 
 def resume_path(output: Path | str) -> Path:
+    """The resume file of a checkpoint path: ``<output>.resume.pt``, next to it."""
     output = Path(output)
     return output.with_name(output.name + ".resume.pt")
 
@@ -136,8 +138,11 @@ def history_paths(output: Path | str) -> tuple[Path, Path]:
 
 def mean_loss(network: DeepForgeNet, tensors: TensorSet, batch_size: int = 1024,
               weights: torch.Tensor | None = None) -> float:
-    """The training loss without augmentation, eval mode: MAE on normalized outputs, each
-    channel weighted by ``weights`` ((6, 1, 1), mean 1; None: unweighted)."""
+    """The training loss without augmentation, in eval mode.
+
+    It is the MAE on normalized outputs, each channel weighted by ``weights`` ((6, 1, 1),
+    mean 1; None: unweighted).
+    """
     if len(tensors) == 0:
         return math.nan
     network.eval()
@@ -200,8 +205,10 @@ def _load_resume(path: Path, settings: TrainSettings, config: NetworkConfig,
 
 def write_history(output: Path | str, history: list[dict[str, float]],
                   title: str = "") -> tuple[Path, Path]:
-    """Loss curves as CSV and PNG (log scale) next to the checkpoint; ``title`` above the plot
-    (the channel weights of a weighted loss)."""
+    """Write the loss curves as CSV and PNG (log scale) next to the checkpoint.
+
+    ``title`` goes above the plot (the channel weights of a weighted loss).
+    """
     csv_path, png_path = history_paths(output)
     if not history:
         return csv_path, png_path
