@@ -1,6 +1,8 @@
-"""Starting and stopping the DeepForge nodes as OS processes (``deepforge run``, the tests, the
-benchmarks): the stand-in for ``ros2 launch`` on a machine without the launch packages, driven
-by the same parameter file as ``launch/deepforge_sim.launch.py``.
+"""Starting and stopping the DeepForge nodes as OS processes.
+
+``deepforge run``, the tests and the benchmarks use it: the stand-in for ``ros2 launch`` on a
+machine without the launch packages, driven by the same parameter file as
+``launch/deepforge_sim.launch.py``.
 
 Every node is started as ``<prefix>/lib/deepforge_ros/<name>_node --ros-args -r __ns:=/<ns>
 --params-file config/deepforge.yaml --params-file <run overrides>``, with its output in a log
@@ -58,6 +60,8 @@ def write_overrides(path: Path, overrides: dict[str, dict[str, Any]]) -> Path:
 
 @dataclass
 class NodeProcess:
+    """One node's OS process and its log file."""
+
     name: str
     popen: subprocess.Popen[bytes]
     log_path: Path
@@ -65,12 +69,15 @@ class NodeProcess:
 
     @property
     def pid(self) -> int:
+        """The process id (also its process group's: each node starts a new session)."""
         return self.popen.pid
 
     def running(self) -> bool:
+        """Whether the process has not exited yet."""
         return self.popen.poll() is None
 
     def output(self) -> str:
+        """Everything the node has written to its log so far."""
         if not self.log.closed:
             self.log.flush()
         return self.log_path.read_text(encoding="utf-8", errors="replace")
@@ -97,6 +104,7 @@ class NodeGraph:
         self._starts: dict[str, int] = {}
 
     def command(self, node: str) -> list[str]:
+        """The command line of a node: its executable, namespace, parameter files, remaps."""
         cmd = [*self.wrapper, str(executable(NODE_EXECUTABLES[node])), "--ros-args", "-r",
                f"__ns:={self.namespace}", "--params-file", str(DEFAULT_PARAMS),
                "--params-file", str(self.params_file)]
@@ -107,6 +115,11 @@ class NodeGraph:
         return cmd
 
     def start(self, nodes: Iterable[str]) -> None:
+        """Start the named nodes, each with a fresh log file (``<node>.<n>.log`` on restarts).
+
+        Raises:
+            RuntimeError: a node is already running.
+        """
         for node in nodes:
             if node in self.processes and self.processes[node].running():
                 raise RuntimeError(f"{node} is already running")
@@ -127,6 +140,7 @@ class NodeGraph:
             return None
 
     def wait_for_output(self, node: str, text: str, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for ``text`` in a node's log; False if it never came."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if text in self.processes[node].output():
@@ -137,6 +151,7 @@ class NodeGraph:
         return False
 
     def signal(self, node: str, sig: int) -> None:
+        """Send ``sig`` to a node's process, if it is still running."""
         proc = self.processes[node]
         if proc.running():
             os.kill(proc.pid, sig)
@@ -172,6 +187,7 @@ class NodeGraph:
 
     def stop_all(self, order: Iterable[str] = ("plant", "soft_sensor", "mpc", "recorder")
                  ) -> dict[str, int]:
+        """Stop every node, in ``order`` first and then the rest; returns their exit codes."""
         codes = {}
         names = [n for n in order if n in self.processes]
         names += [n for n in self.processes if n not in names]

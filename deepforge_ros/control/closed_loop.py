@@ -58,6 +58,8 @@ NOMINAL_WAIT_S = 10.0
 
 @dataclass
 class Decision:
+    """One decision of a closed-loop run: the plan, the wait applied and how it was made."""
+
     stroke_index: int
     planned_waits_s: list[float]
     applied_wait_s: float
@@ -70,6 +72,8 @@ class Decision:
 
 @dataclass
 class ScenarioResult:
+    """One scenario under one controller, judged on the plant's true final field."""
+
     scenario: Scenario
     controller: str
     waits_s: list[float]
@@ -85,9 +89,11 @@ class ScenarioResult:
 
     @property
     def total_wait_s(self) -> float:
+        """The sum of the three applied waits (s)."""
         return float(sum(self.waits_s))
 
     def summary(self) -> dict[str, Any]:
+        """JSON-ready row of a suite report (the final grain field and contours left out)."""
         return {
             "scenario": asdict(self.scenario), "controller": self.controller,
             "waits_s": self.waits_s, "total_wait_s": self.total_wait_s,
@@ -109,8 +115,12 @@ def _camera(scenario: Scenario) -> Any:
 def measure_contour(camera: Any, plant: Any, state: Any,
                     settings: ContourExtractionSettings | None = None
                     ) -> npt.NDArray[np.float64] | None:
-    """A frame of the plant's true surface through the camera, and its extracted contour
-    (None when the extractor refuses the frame, as a lost frame)."""
+    """Render the plant's true surface through the camera and extract the frame's contour.
+
+    Returns:
+        The extracted contour (C), or None when the extractor refuses the frame (a lost
+        frame).
+    """
     image = camera.render_plant(plant.mesh, state.coords, state.temperature_c)
     try:
         contour, _quality = extract_contour(image, settings)
@@ -204,8 +214,11 @@ class ClosedLoop:
 
     # ------------------------------------------------------------------ oracle
     def oracle_plan(self, state: Any, scenario: Scenario, waits_done: list[float]) -> list[float]:
-        """Exhaustive grid search of the remaining waits on the FE plant from ``state``
-        (before stroke len(waits_done) + 1); cost: true violations + k_w * normalized waits."""
+        """Search the remaining waits exhaustively on the grid, on the FE plant from ``state``.
+
+        ``state`` is before stroke len(waits_done) + 1; the cost is the true violations plus
+        k_w * the normalized waits.
+        """
         k = len(waits_done) + 1
         stroked = state.copy()
         self.plant.stroke(stroked, scenario.upsetting_times_s[k - 1])  # shared by all branches
@@ -227,8 +240,11 @@ class ClosedLoop:
         return self.oracle_choose(results)
 
     def oracle_root(self, scenario: Scenario) -> tuple[Any, int]:
-        """The true state at the oracle's first free decision k, after stroke k (what all its
-        branches share), and k: the same plant steps ``run`` takes up to that decision."""
+        """The true state at the oracle's first free decision k, after stroke k, and k.
+
+        All its branches share this state; it is reached by the same plant steps ``run`` takes
+        up to that decision.
+        """
         plant = self.plant
         state = plant.start(scenario.oven_temperature_c, scenario.transport_time_s)
         k = 1
@@ -240,8 +256,11 @@ class ClosedLoop:
         return state, k
 
     def oracle_choose(self, branches: list[list[tuple[tuple[float, ...], Any]]]) -> list[float]:
-        """The best plan of all branches' (waits, final grain) candidates (ties: the shorter
-        waits, so the choice is independent of the order the branches finished in)."""
+        """The best plan of all branches' (waits, final grain) candidates.
+
+        Ties go to the shorter waits, so the choice is independent of the order the branches
+        finished in.
+        """
         candidates = [c for branch in branches for c in branch]
         best = min(candidates, key=lambda c: (
             round(self.spec.violations(c[1]) + float(self.spec.wait_cost(c[0])), 12), c[0]))
@@ -251,8 +270,11 @@ class ClosedLoop:
 def expand_branch(plant: Any, state: Any, upsetting: tuple[float, ...], k: int,
                   first_wait: float, grid: list[float]
                   ) -> list[tuple[tuple[float, ...], Any]]:
-    """All continuations of one first free wait (``state`` after stroke k): (waits, final
-    grain) of each."""
+    """Simulate all continuations of one first free wait, from ``state`` after stroke k.
+
+    Returns:
+        (waits, final grain) of each continuation.
+    """
     plant.wait(state, first_wait)
     out: list[tuple[tuple[float, ...], Any]] = []
 
@@ -278,8 +300,11 @@ def _token(obj: Any) -> str:
 # ------------------------------------------------------------------ tasks (run on the workers)
 @dataclass(frozen=True)
 class LoopRecipe:
-    """What a worker needs to rebuild a ``ClosedLoop`` (a soft sensor is not picklable: it is
-    loaded again from its checkpoint file, which every worker must be able to read)."""
+    """What a worker needs to rebuild a ``ClosedLoop``.
+
+    A soft sensor is not picklable: it is loaded again from its checkpoint file, which every
+    worker must be able to read.
+    """
 
     checkpoint: str | None
     num_threads: int | None
@@ -290,6 +315,7 @@ class LoopRecipe:
 
     @classmethod
     def of(cls, loop: ClosedLoop) -> LoopRecipe:
+        """The recipe of a loop: its soft sensor's checkpoint path, or the predictor itself."""
         predictor = loop.predictor
         checkpoint = getattr(getattr(predictor, "checkpoint", None), "path", None)
         if checkpoint is not None:  # a SoftSensor: rebuilt from its file
@@ -299,6 +325,7 @@ class LoopRecipe:
                    loop.plant.material)
 
     def build(self) -> ClosedLoop:
+        """Rebuild the loop on a worker (the soft sensor loaded from its checkpoint)."""
         from sim_plant.process import Plant
 
         predictor = self.predictor
@@ -360,7 +387,8 @@ def run_suite(loop: ClosedLoop, scenarios: list[Scenario], controllers: list[str
 
     Args:
         loop: the plant, soft sensor and controller settings.
-        scenarios, controllers: what to run.
+        scenarios: the scenarios to run.
+        controllers: the controllers to run each scenario under (of ``CONTROLLERS``).
         client: a ``dask.distributed.Client``: every run (and every oracle branch) is a task on
             its cluster; default: one after the other in this process.
         progress: a progress bar over the finished runs (with a client).
@@ -430,5 +458,6 @@ def _run_distributed(loop: ClosedLoop, scenarios: list[Scenario], controllers: l
 
 
 def save_report(report: dict[str, Any], path: Path | str) -> None:
+    """Write a suite report as JSON, without its private ``_`` entries (the raw results)."""
     clean = {k: v for k, v in report.items() if not k.startswith("_")}
     Path(path).write_text(json.dumps(clean, indent=1, default=str) + "\n")

@@ -36,14 +36,18 @@ def paper_case_histories() -> list[History]:
 
 
 class TorchReference:
-    """The soft sensor's torch path (validate, normalize, ``DeepForgeNet`` under inference mode
-    on one thread, denormalize): ``predict`` only, so the MPC evaluates it without shortcuts."""
+    """The soft sensor's torch path, with ``predict`` only: the MPC evaluates it without shortcuts.
+
+    The path: validate, normalize, ``DeepForgeNet`` under inference mode on one thread,
+    denormalize.
+    """
 
     def __init__(self, sensor: SoftSensor) -> None:
         self.sensor = sensor
 
     def predict(self, contours_c: npt.ArrayLike, strategy_rows: npt.ArrayLike
                 ) -> npt.NDArray[np.float32]:
+        """Predict (B, 6, 21, 11) states through the torch network (as ``SoftSensor.predict``)."""
         c, r = (torch.from_numpy(a) for a in validate_inputs(contours_c, strategy_rows))
         norm = self.sensor.normalization
         with torch.inference_mode():
