@@ -1,0 +1,1 @@
+"""DeepForge ROS: online microstructure control of three-stroke hot upsetting on ROS 2."""

@@ -35,8 +35,11 @@ def _doctor(args: argparse.Namespace) -> int:
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The parser; with ``only``, just that subcommand's module is imported (the others are
-    listed with their help, so ``deepforge --help`` still shows every command)."""
+    """The ``deepforge`` argument parser, with every subcommand.
+
+    With ``only``, just that subcommand's module is imported; the others are listed with their
+    help, so ``deepforge --help`` still shows every command.
+    """
     parser = argparse.ArgumentParser(
         prog="deepforge",
         description="DeepForge ROS: microstructure control of three-stroke hot upsetting.",
@@ -64,6 +67,10 @@ def _command_name(argv: Sequence[str]) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``deepforge`` command line; returns the exit status.
+
+    A bad part spec is one line on stderr and exit status 2, and Ctrl-C exits with 130.
+    """
     words = list(sys.argv[1:] if argv is None else argv)
     name = _command_name(words)
     parser = build_parser(only=name if name in COMMANDS or name == "doctor" else None)

@@ -1,6 +1,8 @@
-"""`deepforge doctor`: checks that this machine can run the DeepForge graph, and says what is
-missing. Each check is a small function returning a ``Check``; none of them needs a running
-graph. Exit status is non-zero when any check fails."""
+"""`deepforge doctor`: checks that this machine can run the DeepForge graph.
+
+It says what is missing. Each check is a small function returning a ``Check``; none of them
+needs a running graph. Exit status is non-zero when any check fails.
+"""
 
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ class Check:
 
 
 def check_python() -> Check:
+    """The interpreter is Python 3.11, the version the ROS 2 Jazzy wheels are built for."""
     version = ".".join(map(str, sys.version_info[:3]))
     if sys.version_info[:2] != (3, 11):
         return Check("python", FAIL, f"Python {version}", "ROS 2 Jazzy wheels need Python 3.11")
@@ -46,6 +49,7 @@ def check_python() -> Check:
 
 
 def check_rclpy() -> Check:
+    """Rclpy imports and its RMW implementation loads."""
     try:
         import rclpy  # noqa: F401
         from rclpy.utilities import get_rmw_implementation_identifier
@@ -62,6 +66,7 @@ def check_rclpy() -> Check:
 
 
 def check_ament_index() -> Check:
+    """The ament index finds both packages and this package's node executables."""
     if not os.environ.get("AMENT_PREFIX_PATH"):
         return Check("ament_index", FAIL, "AMENT_PREFIX_PATH is not set",
                      "source env.sh (it registers the venv and install/ prefixes)")
@@ -108,6 +113,7 @@ def build_messages_fix() -> str:
 
 
 def check_messages() -> Check:
+    """deepforge_msgs imports, has every message type, and its type support loads."""
     try:
         module = importlib.import_module("deepforge_msgs.msg")
     except ImportError as error:
@@ -144,6 +150,7 @@ def domain_id_problem(domain: str) -> str | None:
 
 
 def check_torch() -> Check:
+    """Torch imports; reports its version and thread count."""
     try:
         import torch
     except ImportError as error:
@@ -156,6 +163,7 @@ def check_torch() -> Check:
 
 
 def check_ros_environment() -> Check:
+    """ROS_DOMAIN_ID is a safe id and the discovery range a valid one (warns on an unset id)."""
     domain = os.environ.get("ROS_DOMAIN_ID")
     discovery = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
     notes = []
@@ -188,6 +196,7 @@ def check_ros_environment() -> Check:
 
 
 def check_numerics() -> Check:
+    """The numerical, recording and plotting packages import; reports their versions."""
     missing = []
     versions = []
     for module, distribution in (("numpy", "numpy"), ("scipy", "scipy"), ("mcap", "mcap"),

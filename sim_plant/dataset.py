@@ -63,6 +63,7 @@ def sample_strategies(n_cycles: int, seed: int) -> list[Strategy]:
 
 
 def code_version() -> str:
+    """The installed deepforge_ros version, or "unknown"."""
     try:
         return version("deepforge_ros")
     except PackageNotFoundError:
@@ -79,6 +80,7 @@ class DatasetSpec:
     settings: PlantSettings
 
     def metadata(self) -> dict[str, Any]:
+        """JSON-ready: format version, design, material, plant settings, code version."""
         return {
             "format_version": FORMAT_VERSION,
             "n_cycles": self.n_cycles,
@@ -93,6 +95,10 @@ class DatasetSpec:
         }
 
     def fingerprint(self) -> str:
+        """16 hex digits of the SHA-256 of the metadata without the code version.
+
+        A resumed run accepts only parts with the same fingerprint.
+        """
         blob = json.dumps({k: v for k, v in self.metadata().items() if k != "code_version"},
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -108,8 +114,13 @@ def _chunk_plant(settings: PlantSettings, material: Material) -> Plant:
 
 def run_chunk(items: list[tuple[int, Strategy]], settings: PlantSettings,
               material: Material) -> dict[str, Any]:
-    """Simulate one chunk of cycles (a Dask task): the rows of its chunk file, and the cycles
-    that failed with why. Deterministic: a function of its arguments only."""
+    """Simulate one chunk of cycles (a Dask task).
+
+    Deterministic: a function of its arguments only.
+
+    Returns:
+        The rows of its chunk file, and the cycles that failed with why.
+    """
     plant = _chunk_plant(settings, material)
     rows: dict[str, list[Any]] = {k: [] for k in ARRAYS}
     failed = []
@@ -169,7 +180,8 @@ def generate(
         n_cycles: cycles in the Latin-hypercube design.
         seed: seed of the design.
         workers: worker processes of the local Dask cluster.
-        material, settings: the plant.
+        material: the plant's material.
+        settings: the plant's geometry and numerics (default ``PlantSettings()``).
         progress: a progress bar (cycles).
         keep_parts: keep the chunk files after the merge.
         scheduler: a running Dask scheduler (``tcp://HOST:8786``) instead of a local cluster.

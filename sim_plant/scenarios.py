@@ -32,8 +32,11 @@ NOMINAL_CASE = Scenario("nominal: oven 1200 C", oven_temperature_c=1200.0,
 
 
 def disturbed_suite(n: int = 50, seed: int = 2024) -> list[Scenario]:
-    """The seeded disturbance suite: oven 1160-1220 C (-40..+20 K around 1200), transport
-    0-30 s, a forced first wait of 5-40 s, IR noise 0-5 K (uniform, independent)."""
+    """The seeded suite of ``n`` disturbed scenarios.
+
+    Oven 1160-1220 C (-40..+20 K around 1200), transport 0-30 s, a forced first wait of 5-40 s,
+    IR noise 0-5 K (uniform, independent).
+    """
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):

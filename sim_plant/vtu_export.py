@@ -56,8 +56,11 @@ def _write_collection(path: Path, steps: Sequence[tuple[float, str]]) -> None:
 def export_cycles(directory: Path | str, strategies: Sequence[Strategy],
                   plant: Plant | None = None,
                   cycle_index: Sequence[int] | None = None) -> list[CycleResult]:
-    """Simulate the cycles and write them as VTU series plus the manifest; return the plant's
-    results (the same cycles as ``Plant.simulate`` gives, bit for bit)."""
+    """Simulate the cycles and write them as VTU series plus the manifest.
+
+    Returns:
+        The plant's results: the same cycles as ``Plant.simulate`` gives, bit for bit.
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     plant = plant or Plant()
@@ -94,8 +97,10 @@ def export_cycles(directory: Path | str, strategies: Sequence[Strategy],
 
 def dataset_arrays(results: Sequence[CycleResult],
                    cycle_index: Sequence[int] | None = None) -> dict[str, Any]:
-    """The contract's arrays (``deepforge_ros.dataset``) of plant results, as the plant's
-    dataset generation stores them."""
+    """The contract's arrays (``deepforge_ros.dataset``) of plant results.
+
+    They are what the plant's dataset generation stores.
+    """
     ids = list(cycle_index) if cycle_index is not None else list(range(len(results)))
     s = [r.strategy for r in results]
     return {

@@ -24,6 +24,11 @@ def stamp_ns(stamp: Any) -> int:
 
 
 def event_from_msg(msg: Any) -> Event:
+    """Decode a ``PressEvent`` message.
+
+    Raises:
+        ValueError: an unknown phase.
+    """
     try:
         phase = Phase(int(msg.phase))
     except ValueError as error:
@@ -36,6 +41,7 @@ def event_from_msg(msg: Any) -> Event:
 
 
 def contour_from_msg(msg: Any) -> Contour:
+    """Decode a ``SurfaceTemperature`` message; one without 32 values counts as invalid."""
     values = np.asarray(msg.temperature_c, dtype=np.float32)
     return Contour(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.contour_index), values,
                    bool(msg.valid) and values.shape == (layout.N_CONTOUR,), msg.detail,
@@ -43,6 +49,11 @@ def contour_from_msg(msg: Any) -> Contour:
 
 
 def fields_from_msg(msg: Any) -> Fields:
+    """Decode a ``MicrostructureField`` message into the (6, 21, 11) state.
+
+    Raises:
+        ValueError: a grid or a value count other than the layout's.
+    """
     data = np.asarray(msg.data, dtype=np.float32)
     if (msg.rows, msg.cols) != (layout.N_ROWS, layout.N_COLS) or data.size != np.prod(
             layout.STATE_SHAPE):
@@ -54,6 +65,7 @@ def fields_from_msg(msg: Any) -> Fields:
 
 
 def command_from_msg(msg: Any) -> Command:
+    """Decode a ``WaitTimeCommand`` message, its signature included."""
     return Command(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
                    float(msg.wait_time_s), tuple(float(w) for w in msg.planned_wait_times_s),
                    float(msg.predicted_cost), float(msg.predicted_violations),

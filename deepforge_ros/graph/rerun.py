@@ -1,7 +1,8 @@
-"""Offline re-run of the soft sensor and the controller on a recorded run (``deepforge replay
-BAG --rerun``): the recorded IR frames and press events go through the same ``Estimator`` and
-``Decider`` the nodes use, in the recorded (log-time) order, and the re-computed contours,
-fields and wait-time commands are compared with the recorded ones.
+"""Offline re-run of the soft sensor and the controller on a recorded run.
+
+``deepforge replay BAG --rerun``: the recorded IR frames and press events go through the same
+``Estimator`` and ``Decider`` the nodes use, in the recorded (log-time) order, and the
+re-computed contours, fields and wait-time commands are compared with the recorded ones.
 
 With the same checkpoint and settings the decisions are identical: what the graph did is
 reproducible from its bag. With another checkpoint or settings (``--checkpoint``, a retrained
@@ -52,6 +53,12 @@ class _Press:
 
 @dataclass(frozen=True)
 class RerunSettings:
+    """What the re-run needs of the nodes' settings.
+
+    The camera's raw-count conversion (``raw_scale``, ``raw_offset``), the contour extraction
+    and the controller.
+    """
+
     raw_scale: float = 10.0
     raw_offset: float = 1000.0
     extraction: ContourExtractionSettings = field(default_factory=ContourExtractionSettings)
