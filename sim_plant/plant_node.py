@@ -19,6 +19,10 @@ Time: the plant owns the sim clock. ``mode: realtime`` advances it at ``real_tim
 wall time (ticks at ``clock_rate_hz``); the FE computations themselves take no sim time.
 ``mode: lockstep`` (tests) jumps the clock and, before each wait, holds until the command for
 that wait has arrived or ``command_timeout_s`` (wall) has passed: fast and deterministic.
+
+The cycle's state machine, its sim clock and its worker loop are plain Python
+(``deepforge_ros.graph.press_cycle.PressCycle``, unit-tested in one process); this node adapts
+them: it is the cycle's ports (clock, events, frames, true fields) and feeds it the commands.
 """
 
 from __future__ import annotations
@@ -35,14 +39,13 @@ from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
 from deepforge_ros.graph import auth, topics
-from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Phase, Source
+from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Source
 from deepforge_ros.graph.press import (
     NOT_AUTHENTICATED_WARNING,
     CommandGate,
     PressLimits,
-    is_authentication_failure,
-    wait_end_detail,
 )
+from deepforge_ros.graph.press_cycle import ClockSettings, CycleRecipe, PressCycle
 from deepforge_ros.ir.image import ENCODINGS
 from deepforge_ros.nodes import convert
 from deepforge_ros.nodes.common import (
@@ -112,19 +115,15 @@ class PlantNode(DeepForgeNode):
         keys = auth.load_public_keys(auth.split_paths(str(self.param("command_public_keys"))))
         self.gate = CommandGate(self._limits(self.values()),
                                 auth.CommandVerifier(keys) if keys else None)
-        self.rejections: list[str] = []  # since the last WAIT_END / QUENCH: go into its detail
         self.graph_problem = ""
-        self.lock = threading.Condition()
-        self.sim_ns = time.time_ns()
-        self.wait_start_ns: int | None = None
-        self.stroke_start_wall = 0.0
-        self.answered: set[tuple[str, int]] = set()
-        self.latencies_ms: list[float] = []
         self.counts = {"cycles": 0, "commands": 0, "rejected": 0, "unauthenticated": 0,
                        "defaults": 0, "waits_without_command": 0}
         self.last_rejection = ""
         self.stop = threading.Event()
         self.done = threading.Event()
+        self.cycle = PressCycle(self.plant, self, self.gate, self._clock_settings,
+                                lambda: float(self.param("nominal_oven_temperature_c")),
+                                stop=self.stop)
         self.clock_pub = self.publisher(topics.CLOCK, Clock)
         self.image_pub = self.publisher(topics.IR_IMAGE, Image)
         self.event_pub = self.publisher(topics.PRESS_EVENTS, PressEvent)
@@ -166,8 +165,12 @@ class PlantNode(DeepForgeNode):
         return None
 
     def _reconfigure(self) -> None:
-        with self.lock:
-            self.gate.limits = self._limits(self.values())
+        self.cycle.set_limits(self._limits(self.values()))
+
+    def _clock_settings(self) -> ClockSettings:
+        return ClockSettings(str(self.param("mode")), float(self.param("real_time_factor")),
+                             float(self.param("clock_rate_hz")),
+                             float(self.param("command_timeout_s")))
 
     def scenarios(self) -> list[Scenario]:
         name = self.param("scenario")
@@ -182,22 +185,9 @@ class PlantNode(DeepForgeNode):
     # ------------------------------------------------------------------ commands
     def on_command(self, msg: WaitTimeCommand) -> None:
         command = convert.command_from_msg(msg)
-        with self.lock:
-            self.counts["commands"] += 1
-            elapsed = (None if self.wait_start_ns is None
-                       else (self.sim_ns - self.wait_start_ns) / NS)
-            reason = self.gate.offer(command, elapsed, self.sim_ns)
-            forged = is_authentication_failure(reason)
-            key = (command.workpiece_id, command.stroke_index)
-            if reason is not None:
-                self.rejections.append(reason)
-            if key == (self.gate.workpiece_id, self.gate.stroke_index) and not forged:
-                if key not in self.answered:
-                    self.latencies_ms.append((time.perf_counter() - self.stroke_start_wall)
-                                             * 1000.0)
-                    del self.latencies_ms[:-1000]
-                self.answered.add(key)
-            self.lock.notify_all()
+        self.counts["commands"] += 1
+        offer = self.cycle.offer(command)
+        reason, forged = offer.reason, offer.forged
         if reason is not None:
             self.counts["rejected"] += 1
             self.counts["unauthenticated"] += forged
@@ -210,64 +200,28 @@ class PlantNode(DeepForgeNode):
                 self.get_logger().warning(text)
             self.diagnose(ERROR if forged else WARN, text, self._values(), "commands")
 
-    # ------------------------------------------------------------------ time
-    def _publish_clock(self) -> None:
+    # ------------------------------------------------------------------ ports of the cycle
+    def clock(self, stamp_ns: int) -> None:
         msg = Clock()
-        msg.clock = convert.to_stamp(self.sim_ns)
+        msg.clock = convert.to_stamp(stamp_ns)
         self.clock_pub.publish(msg)
 
-    def _advance(self, seconds: float, until_wait_end: bool = False) -> None:
-        """Let sim time pass (a transport, a stroke or a wait). In a wait the end may move
-        while it runs (a command arrived): it ends at wait start + the plan's wait time."""
-        if self.param("mode") == "lockstep":
-            with self.lock:
-                target = (self.wait_start_ns + int(self.gate.wait.wait_time_s * NS)
-                          if until_wait_end and self.gate.wait and self.wait_start_ns is not None
-                          else self.sim_ns + int(seconds * NS))
-                self.sim_ns = max(self.sim_ns, target)
-            self._publish_clock()
-            return
-        period = 1.0 / float(self.param("clock_rate_hz"))
-        end_ns = self.sim_ns + int(seconds * NS)
-        last = time.monotonic()
-        while not self.stop.is_set():
-            with self.lock:
-                if until_wait_end and self.gate.wait and self.wait_start_ns is not None:
-                    end_ns = self.wait_start_ns + int(self.gate.wait.wait_time_s * NS)
-                if self.sim_ns >= end_ns:
-                    break
-            time.sleep(period)
-            now = time.monotonic()
-            step = int((now - last) * float(self.param("real_time_factor")) * NS)
-            last = now
-            with self.lock:
-                self.sim_ns = min(self.sim_ns + step, end_ns)
-            self._publish_clock()
-        self._publish_clock()
-
-    # ------------------------------------------------------------------ the cycles
-    def _event(self, workpiece: str, k: int, phase: Phase, scenario: Scenario,
-               wait_s: float = 0.0, is_default: bool = False, detail: str = "") -> None:
-        up = scenario.upsetting_times_s[k - 1] if k >= 1 else 0.0
-        strain = layout.HEIGHT_STRAINS[k - 1] if k >= 1 else 0.0
-        event = Event(self.sim_ns, workpiece, k, phase, up if phase != Phase.QUENCH else 0.0,
-                      strain if phase != Phase.QUENCH else 0.0, scenario.transport_time_s,
-                      wait_s, is_default, float(self.param("nominal_oven_temperature_c")),
-                      detail)
+    def event(self, event: Event) -> None:
         self.event_pub.publish(convert.event_to_msg(event, self.press))
 
-    def _frame(self, camera: Any, state: Any) -> None:
+    def frame(self, camera: Any, state: Any, stamp_ns: int) -> None:
         image = camera.render_plant(self.plant.mesh, state.coords, state.temperature_c)
         self.image_pub.publish(convert.temperature_image(
-            image, self.sim_ns, str(self.param("image_encoding")),
+            image, stamp_ns, str(self.param("image_encoding")),
             float(self.param("raw_scale")), float(self.param("raw_offset"))))
 
-    def _truth(self, workpiece: str, k: int, state: Any) -> None:
+    def truth(self, workpiece_id: str, k: int, state: Any, stamp_ns: int) -> None:
         if self.param("publish_ground_truth"):
             self.truth_pub.publish(convert.fields_to_msg(Fields(
-                self.sim_ns, workpiece, k, Source.GROUND_TRUTH, GROUND_TRUTH_MODEL_ID,
+                stamp_ns, workpiece_id, k, Source.GROUND_TRUTH, GROUND_TRUTH_MODEL_ID,
                 np.asarray(state.states[-1], dtype=np.float32))))
 
+    # ------------------------------------------------------------------ the cycles
     def _wait_for_graph(self) -> None:
         expected = [str(n) for n in self.param("expected_nodes")]
         deadline = time.monotonic() + float(self.param("graph_wait_s"))
@@ -293,19 +247,11 @@ class PlantNode(DeepForgeNode):
                                       "its defaults where no command arrives")
 
     def _run(self) -> None:
-        from sim_plant.camera import CameraSettings, IRCamera
 
         try:
             self._wait_for_graph()
-            scenarios = self.scenarios()
-            for n in range(int(self.param("cycles"))):
-                if self.stop.is_set():
-                    return
-                scenario = scenarios[n % len(scenarios)]
-                camera = IRCamera(CameraSettings(noise_sigma_k=scenario.ir_noise_k),
-                                  seed=scenario.seed + n)
-                self._cycle(f"{self.press}-{self.session}-{n + 1:06d}", scenario, camera)
-                self.counts["cycles"] += 1
+            self.cycle.run_cycles(int(self.param("cycles")), self.scenarios(),
+                                  self._workpiece_id, self._camera)
         except Exception as error:  # noqa: BLE001 - reported, then the node stays up
             self.get_logger().error(f"press cycle failed: {type(error).__name__}: {error}")
             self.diagnose(WARN, f"press cycle failed: {error}", self._values(), "cycles")
@@ -316,75 +262,27 @@ class PlantNode(DeepForgeNode):
                 self.get_logger().info("all cycles done: shutting down")
                 self.context.try_shutdown()
 
-    def _cycle(self, workpiece: str, scenario: Scenario, camera: Any) -> None:
-        with self.lock:
-            self.gate.new_workpiece(workpiece)
-            self.wait_start_ns = None
-            self.answered = {key for key in self.answered if key[0] == workpiece}
-        self._event(workpiece, 0, Phase.TRANSPORT_START, scenario, detail=scenario.name)
-        self.get_logger().info(f"{workpiece}: {scenario.name}")
-        state = self.plant.start(scenario.oven_temperature_c, scenario.transport_time_s)
-        self._advance(scenario.transport_time_s)
-        for k in range(1, layout.N_STROKES + 1):
-            if self.stop.is_set():
-                return
-            self._frame(camera, state)
-            with self.lock:
-                self.gate.begin_stroke(k)
-                self.stroke_start_wall = time.perf_counter()
-            self._event(workpiece, k, Phase.STROKE_START, scenario)
-            self.plant.stroke(state, scenario.upsetting_times_s[k - 1])
-            self._advance(scenario.upsetting_times_s[k - 1])
-            if self.param("mode") == "lockstep":
-                deadline = time.monotonic() + float(self.param("command_timeout_s"))
-                with self.lock:
-                    while ((workpiece, k) not in self.answered and not self.stop.is_set()
-                           and time.monotonic() < deadline):
-                        self.lock.wait(timeout=0.05)
-            with self.lock:
-                plan = self.gate.begin_wait(k)
-                self.wait_start_ns = self.sim_ns
-            forced = k == 1 and scenario.forced_first_wait_s is not None
-            self._event(workpiece, k, Phase.STROKE_END, scenario, plan.wait_time_s,
-                        plan.is_default, f"wait planned from {plan.source}")
-            if forced:
-                with self.lock:
-                    self.gate.force_wait(float(scenario.forced_first_wait_s or 0.0),
-                                         "a stalled handler (disturbance)")
-            self._advance(0.0, until_wait_end=True)
-            with self.lock:
-                applied = self.gate.wait
-                self.wait_start_ns = None
-                commanded = (workpiece, k) in self.answered
-            assert applied is not None
-            is_default = applied.is_default
-            self.counts["defaults"] += is_default
-            detail = f"from {applied.source}"
-            if not commanded:  # a silent controller or a cut link: say so, in the record too
-                detail += f"; no command for wait {k} arrived"
-                self._no_command(workpiece, k, applied.wait_time_s, detail)
-            self.plant.wait(state, applied.wait_time_s)
-            self._truth(workpiece, k, state)
-            self._event(workpiece, k, Phase.WAIT_END, scenario, applied.wait_time_s, is_default,
-                        wait_end_detail(detail, self._take_rejections()))
-        self._frame(camera, state)
-        self._event(workpiece, layout.N_STROKES, Phase.QUENCH, scenario,
-                    detail=wait_end_detail("", self._take_rejections()))
+    def _workpiece_id(self, n: int) -> str:
+        return f"{self.press}-{self.session}-{n + 1:06d}"
 
-    def _take_rejections(self) -> list[str]:
-        with self.lock:
-            out, self.rejections = self.rejections, []
-        return out
+    def _camera(self, scenario: CycleRecipe, n: int) -> Any:
+        from sim_plant.camera import CameraSettings, IRCamera
+
+        self.get_logger().info(f"{self._workpiece_id(n)}: {scenario.name}")
+        return IRCamera(CameraSettings(noise_sigma_k=float(getattr(scenario, "ir_noise_k", 0.0))),
+                        seed=int(getattr(scenario, "seed", 0)) + n)
 
     # ------------------------------------------------------------------ status
     def _values(self) -> dict[str, Any]:
-        lat = np.asarray(self.latencies_ms[-200:])
-        return {**self.counts, "sim_time_s": f"{self.sim_ns / NS:.3f}",
+        lat = np.asarray(self.cycle.latencies_ms[-200:])
+        counts = {**self.counts, "cycles": self.cycle.cycles_done,
+                  "defaults": self.cycle.defaults}
+        return {**counts, "sim_time_s": f"{self.cycle.sim_ns / NS:.3f}",
                 "command_latency_median_ms": f"{np.median(lat):.2f}" if lat.size else "nan",
                 "command_latency_max_ms": f"{lat.max():.2f}" if lat.size else "nan",
                 "last_rejection": self.last_rejection}
 
-    def _no_command(self, workpiece: str, k: int, wait_s: float, detail: str) -> None:
+    def no_command(self, workpiece: str, k: int, wait_s: float, detail: str) -> None:
         self.counts["waits_without_command"] += 1
         text = f"{workpiece} wait {k} ran {wait_s:g} s {detail}"
         self.get_logger().warning(text)
@@ -424,7 +322,7 @@ class PlantNode(DeepForgeNode):
             self.graph_problem = problem
         if problem:
             self.diagnose(ERROR, f"command path: {problem}", self._values(), "graph")
-        level = (WARN if self.counts["rejected"] or self.counts["defaults"]
+        level = (WARN if self.counts["rejected"] or self.cycle.defaults
                  or self.counts["waits_without_command"] else OK)
         if self.counts["unauthenticated"] or problem:
             level = ERROR
@@ -433,8 +331,8 @@ class PlantNode(DeepForgeNode):
 
     def close(self) -> None:
         self.stop.set()
-        with self.lock:
-            self.lock.notify_all()
+        with self.cycle.lock:
+            self.cycle.lock.notify_all()
         self.worker.join(timeout=5.0)
         super().close()
 
