@@ -121,18 +121,57 @@ def test_volume_conserved_over_three_strokes(mesh: Mesh, lubricated: list[Stroke
     assert lubricated[-1].die_top_z_m == pytest.approx(HEIGHT_M * np.exp(-total_strain))
 
 
-@pytest.mark.parametrize("m", [0.3, 0.7])
-def test_flat_disc_pressure_matches_slab_method(m: float) -> None:
-    # A flat disc (d/h = 5) stays a cylinder, where the slab method's assumptions hold.
-    disc = build_mesh(RADIUS_M, 0.02, refine=2)
+def disc_pressures(height_m: float, m: float) -> list[tuple[float, float]]:
+    """(p / sigma, upper-bound friction term) per increment of a 10 % stroke of a flat disc."""
+    disc = build_mesh(RADIUS_M, height_m, refine=2)
     solver = StrokeSolver(disc, flow_stress_mpa=perfectly_plastic, friction_factor=m)
     res = run_stroke(solver, disc.coords0, 0.0, 0.1, UPSETTING_TIME_S, TEMPERATURE_C,
                      GRAIN_UM, n_increments=10)
+    out = []
     for inc in res.increments:
         p, d, h = mean_die_pressure(inc)
-        expected = slab_pressure_ratio(m, d, h)
-        assert expected > 1.25  # friction is a visible part of the load
-        assert p / (FLOW_STRESS_MPA * 1e6) == pytest.approx(expected, rel=0.10)
+        out.append((p / (FLOW_STRESS_MPA * 1e6), slab_pressure_ratio(m, d, h) - 1.0))
+    return out
+
+
+def test_frictionless_disc_pressure_is_the_flow_stress() -> None:
+    for ratio, term in disc_pressures(0.02, 0.0):
+        assert term == 0.0
+        assert ratio == pytest.approx(1.0, abs=1e-3)  # measured 1.0000
+
+
+# d/h = 10 and 5. Reference: the load of the homogeneous velocity field with shear friction
+# (Avitzur's upper bound, also the slab method), F / (A sigma) = 1 + m d / (3 sqrt(3) h). That
+# field is linear, so the Q4 space contains it: the FE load can only be lower (a better
+# kinematically admissible field), and the gap closes as m h / d -> 0. Measured FE friction term
+# over the formula's: 0.991 / 0.974 / 0.935 (d/h 10) and 0.983 / 0.946-0.966 / 0.867-0.896
+# (d/h 5) for m = 0.1 / 0.3 / 0.7; the same at refine 4 (mesh-converged).
+@pytest.mark.parametrize(("height_m", "m", "lowest"), [
+    (0.01, 0.1, 0.97), (0.01, 0.3, 0.95), (0.01, 0.7, 0.90),
+    (0.02, 0.1, 0.95), (0.02, 0.3, 0.90), (0.02, 0.7, 0.83),
+])
+def test_disc_friction_load_matches_the_upper_bound(height_m: float, m: float,
+                                                     lowest: float) -> None:
+    frictionless = disc_pressures(height_m, 0.0)
+    runs = disc_pressures(height_m, m)
+    for (ratio, term), (ratio0, _) in zip(runs, frictionless, strict=True):
+        assert term > 0.09  # friction is a visible part of the load (10-137 %)
+        friction = ratio - ratio0  # what friction adds to the same stroke without it
+        # Never above the upper bound (0.5 % for the arctan regularisation and quadrature),
+        # and within a few per cent below it: m = 0 (friction 0) and a friction term 10 % off
+        # both fail.
+        assert lowest * term <= friction <= 1.005 * term, (ratio, ratio0, term)
+
+
+def test_disc_friction_gap_to_the_upper_bound_grows_with_m_h_over_d() -> None:
+    """The homogeneous field is exact as m h / d -> 0: the FE's shortfall shrinks with it."""
+    shortfall = {}
+    for height_m, m in ((0.01, 0.1), (0.01, 0.3), (0.02, 0.3), (0.02, 0.7)):
+        (ratio, term), (ratio0, _) = disc_pressures(height_m, m)[0], disc_pressures(
+            height_m, 0.0)[0]
+        shortfall[height_m, m] = 1.0 - (ratio - ratio0) / term
+    assert 0.0 < shortfall[0.01, 0.1] < shortfall[0.01, 0.3] < shortfall[0.02, 0.3]
+    assert shortfall[0.02, 0.3] < shortfall[0.02, 0.7]
 
 
 @pytest.mark.parametrize("m", [0.3, 0.7])
@@ -141,7 +180,15 @@ def test_billet_pressure_and_barrelling(
 ) -> None:
     stroke = plastic_runs[m][0]
     p, d, h = mean_die_pressure(stroke.increments[0])  # still a cylinder
-    assert p / (FLOW_STRESS_MPA * 1e6) == pytest.approx(slab_pressure_ratio(m, d, h), rel=0.10)
+    ratio = p / (FLOW_STRESS_MPA * 1e6)
+    term = slab_pressure_ratio(m, d, h) - 1.0  # 0.039 / 0.091 for d/h = 0.67
+    # A tall billet barrels at once, so the face pressure is no clean friction measure (the
+    # disc tests above are); it must still stay below the homogeneous field's load (rigorous)
+    # and show friction: measured 1.019 (m = 0.3) against 1.0000 without friction.
+    assert 1.01 < ratio <= 1.0 + 1.005 * term
+    if m == 0.7:
+        p3 = mean_die_pressure(plastic_runs[0.3][0].increments[0])[0]
+        assert p > p3  # more friction, more load
     r_outer = outer_radius(mesh, stroke.coords_m)
     bulge = r_outer[mesh.nz // 2] - max(r_outer[0], r_outer[-1])
     assert bulge > 0.1 * RADIUS_M  # 5 mm and more on a 50 mm radius
