@@ -66,19 +66,29 @@ class CycleRecipe(Protocol):
     """What the cycle needs of a scenario (``sim_plant.scenarios.Scenario`` has it)."""
 
     @property
-    def name(self) -> str: ...
+    def name(self) -> str:
+        """The scenario's label (the detail of TRANSPORT_START)."""
+        ...
 
     @property
-    def oven_temperature_c(self) -> float: ...
+    def oven_temperature_c(self) -> float:
+        """Oven temperature, C."""
+        ...
 
     @property
-    def transport_time_s(self) -> float: ...
+    def transport_time_s(self) -> float:
+        """Oven to stroke 1, s."""
+        ...
 
     @property
-    def forced_first_wait_s(self) -> float | None: ...
+    def forced_first_wait_s(self) -> float | None:
+        """A first wait the cell forces (a disturbance), s; None: none."""
+        ...
 
     @property
-    def upsetting_times_s(self) -> tuple[float, float, float]: ...
+    def upsetting_times_s(self) -> tuple[float, float, float]:
+        """Duration of strokes 1..3, s."""
+        ...
 
 
 class CyclePlant(Protocol):
@@ -142,8 +152,11 @@ class SimClock:
         self.ns = start_ns
 
     def advance(self, seconds: float, end_ns: Callable[[], int | None] | None = None) -> None:
-        """Let ``seconds`` of sim time pass; with ``end_ns``, until the time it returns (read
-        at every tick, so a wait's end may move while it runs; None: ``seconds``)."""
+        """Let ``seconds`` of sim time pass.
+
+        With ``end_ns``, until the time it returns instead (read at every tick, so a wait's
+        end may move while it runs; None: ``seconds``).
+        """
         s = self.settings()
         if s.mode == "lockstep":
             with self.lock:
