@@ -1,12 +1,15 @@
-"""`deepforge bag-info BAG`: what a bag holds, like ``ros2 bag info`` (files, size, storage,
-duration, start and end, message counts, and per topic its type, count and offered QoS), plus
-whether the recorder finalized it. BAG is a bag directory or an ``.mcap`` file.
+"""`deepforge bag-info BAG`: what a bag holds, like ``ros2 bag info``.
+
+It shows files, size, storage, duration, start and end, message counts, and per topic its type,
+count and offered QoS, plus whether the recorder finalized it. BAG is a bag directory or an
+``.mcap`` file.
 
 ``--verify`` reads every chunk and message: chunk CRCs, message indexes, declared sizes, the
 data-section and summary CRCs and the counts against the statistics and ``metadata.yaml``.
 Exit status: 0 for a readable bag (also one cut off by a kill or marked incomplete by its
 writer, which the Status line says), 1 for a bag that cannot be read or has corruption (each
-problem one line, with what was skipped)."""
+problem one line, with what was skipped).
+"""
 
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ LABEL_WIDTH = 19  # "Topic information: " as ros2 bag info aligns it
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge bag-info`` to its parser."""
     parser.add_argument("bag", help="bag directory (with metadata.yaml or .mcap files) or an "
                         ".mcap file")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -120,6 +124,7 @@ def format_verify(report: VerifyReport) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print what the bag holds; exit 1 if it cannot be read or has corruption, else 0."""
     try:
         with BagReader(args.bag) as reader:
             summary = reader.summary

@@ -1,5 +1,7 @@
-"""`deepforge closed-loop`: the FE plant with the IR camera, the soft sensor and a controller in
-the loop (library level), for one scenario or a named suite, judged on the plant."""
+"""`deepforge closed-loop`: the FE plant, IR camera, soft sensor and a controller in the loop.
+
+At library level, for one scenario or a named suite, judged on the plant.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +20,11 @@ if TYPE_CHECKING:
 
 def scenario_from_options(oven_c: float, transport_s: float, forced_first_wait_s: float | None,
                           ir_noise_k: float) -> Scenario:
-    """The scenario the options describe: the paper case (``PAPER_CASE``, its label) when they
-    are its values, which are the defaults; else a "custom" one named by its values."""
+    """The scenario the options describe.
+
+    It is the paper case (``PAPER_CASE``, its label) when they are its values, which are the
+    defaults; else a "custom" one named by its values.
+    """
     from deepforge_ros.control.closed_loop import PAPER_CASE, Scenario
 
     paper = (PAPER_CASE.oven_temperature_c, PAPER_CASE.transport_time_s,
@@ -33,6 +38,7 @@ def scenario_from_options(oven_c: float, transport_s: float, forced_first_wait_s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge closed-loop`` to its parser."""
     from deepforge_ros.control.closed_loop import CONTROLLERS, SUITES
 
     parser.add_argument("--suite", choices=sorted(SUITES),
@@ -56,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the scenario or suite and print the report; exit 2 on a bad spec or cluster."""
     from deepforge_ros.control.closed_loop import (
         SUITES,
         ClosedLoop,

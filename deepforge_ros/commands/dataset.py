@@ -11,6 +11,7 @@ from deepforge_ros.parallel import add_cluster_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge dataset`` to its parser."""
     parser.add_argument("--cycles", type=int, required=True, help="number of cycles")
     parser.add_argument("--seed", type=int, required=True, help="seed of the Latin hypercube")
     parser.add_argument("--output", required=True, help="output .npz file")
@@ -22,6 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Generate (or resume) the dataset; exit 2 on bad options or a cluster error."""
     from deepforge_ros.parallel import ClusterError
     from sim_plant.dataset import generate
 

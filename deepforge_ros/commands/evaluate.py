@@ -7,6 +7,7 @@ import json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge evaluate`` to its parser."""
     parser.add_argument("--checkpoint", required=True, help="soft-sensor checkpoint (.pt)")
     parser.add_argument("--dataset", required=True, help="dataset .npz")
     parser.add_argument("--split", choices=("train", "val", "test", "all"), default="test",
@@ -27,6 +28,7 @@ def _table(title: str, channels: dict[str, dict[str, float]]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Evaluate the checkpoint and print the report; exit 2 on a bad checkpoint or input."""
     from deepforge_ros.model.checkpoint import CheckpointError
     from deepforge_ros.model.evaluate import evaluate
 

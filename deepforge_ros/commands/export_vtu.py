@@ -7,6 +7,7 @@ import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge export-vtu`` to its parser."""
     parser.add_argument("--cycles", type=int, required=True, help="number of cycles")
     parser.add_argument("--seed", type=int, required=True,
                         help="seed of the Latin hypercube (as `deepforge dataset`)")
@@ -17,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Simulate and export the cycles as VTU series; exit 2 on bad options or output."""
     from deepforge_ros.dataset import write
     from sim_plant.dataset import sample_strategies
     from sim_plant.vtu_export import MANIFEST_NAME, dataset_arrays, export_cycles

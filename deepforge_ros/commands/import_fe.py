@@ -10,6 +10,7 @@ from deepforge_ros.dataset.vtu import FIELD_KEYS, LENGTH_UNITS, TEMPERATURE_UNIT
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge import`` to its parser."""
     parser.add_argument("manifest", help="cycles.csv: one row per cycle (its .pvd series and "
                         "process parameters)")
     parser.add_argument("--output", required=True, help="dataset .npz to write")
@@ -40,6 +41,7 @@ def parse_fields(pairs: list[str]) -> dict[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Import the FE series into a dataset; exit 2 on an export or option it cannot read."""
     from deepforge_ros.dataset.vtu import ImportSettings, import_series
 
     try:

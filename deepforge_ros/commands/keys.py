@@ -1,5 +1,6 @@
-"""`deepforge keys`: the Ed25519 key pair a controller signs its wait-time commands with
-(``deepforge_ros.graph.auth``, SECURITY.md).
+"""`deepforge keys`: the Ed25519 key pair a controller signs its wait-time commands with.
+
+See ``deepforge_ros.graph.auth`` and SECURITY.md.
 
     deepforge keys generate DIR [--name controller] [--force]   # DIR/NAME.key (0600), .pub
     deepforge keys show FILE                                     # key id of a key file
@@ -17,6 +18,7 @@ import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge keys`` to its parser."""
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     generate = sub.add_parser("generate", help="write a new key pair: NAME.key (mode 0600) and "
                               "NAME.pub")
@@ -30,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Generate a key pair or show a key id; exit 2 on a key file error."""
     from deepforge_ros.graph import auth
 
     try:

@@ -49,6 +49,7 @@ NODE_NAME = "deepforge_replay"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge replay`` to its parser."""
     parser.add_argument("bag", help="bag directory (with metadata.yaml or .mcap files) or an "
                         ".mcap file")
     parser.add_argument("--rate", type=float, default=1.0,
@@ -102,8 +103,11 @@ class ReplayTopic:
 
 
 def retarget(name: str, namespace: str) -> str:
-    """The name of a recorded topic in ``namespace``: a contract topic (``<any ns>/press/events``)
-    moves into it; absolute contract topics and unknown topics keep their name."""
+    """The name of a recorded topic when it is played into ``namespace``.
+
+    A contract topic (``<any ns>/press/events``) moves into it; absolute contract topics and
+    unknown topics keep their name.
+    """
     split = topics.split_name(name)
     if split is None or split[1].startswith("/"):
         return name
@@ -118,9 +122,14 @@ def _matches(selector: str, name: str) -> bool:
 
 def select_topics(summary: BagSummary, selectors: Sequence[str] | None = None,
                   namespace: str | None = None, clock: bool = True) -> list[ReplayTopic]:
-    """The topics to play: all recorded ones with messages, or those ``selectors`` name
-    (ValueError for a selector that matches none); ``/clock`` only if ``clock``, and then the
-    recorded one whether or not it is selected (the time the recorded stamps refer to)."""
+    """The topics to play: all recorded ones with messages, or those ``selectors`` name.
+
+    ``/clock`` is played only if ``clock``, and then the recorded one whether or not it is
+    selected (the time the recorded stamps refer to).
+
+    Raises:
+        ValueError: a selector that matches no recorded topic.
+    """
     recorded = [t for t in summary.topics if t.message_count > 0]
     clock_recorded = any(t.name == topics.CLOCK.name for t in recorded)
     if selectors:
@@ -161,6 +170,7 @@ class ReplayReport:
     interrupted: bool = False
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: every field (``deepforge replay --json``)."""
         return asdict(self)
 
 
@@ -172,7 +182,8 @@ def replay(reader: BagReader, plan: Sequence[ReplayTopic], *, rate: float = 1.0,
 
     ``generate_clock``: publish a /clock from the log times unless the plan replays the
     recorded /clock. ``node``: an rclpy node to publish from (default: one is created, which
-    needs ``rclpy.init`` to have been called)."""
+    needs ``rclpy.init`` to have been called).
+    """
     import rclpy
     from rclpy.duration import Duration
     from rosgraph_msgs.msg import Clock
@@ -246,8 +257,11 @@ def replay(reader: BagReader, plan: Sequence[ReplayTopic], *, rate: float = 1.0,
 
 def _wait_for_subscribers(publishers: dict[str, Any], timeout_s: float
                           ) -> tuple[float, list[str]]:
-    """Wait until every publisher has a matched subscription (or the timeout); returns the time
-    waited and the topics still without one."""
+    """Wait until every publisher has a matched subscription, or the timeout.
+
+    Returns:
+        The time waited and the topics still without a subscription.
+    """
     start = time.monotonic()
     deadline = start + max(timeout_s, 0.0)
     lonely = sorted(n for n, p in publishers.items() if p.get_subscription_count() == 0)
@@ -279,8 +293,10 @@ def decode(message: BagMessage) -> Any:
 
 def recorded_inputs(reader: BagReader, names: Iterable[str] = RERUN_TOPICS
                     ) -> Iterator[tuple[BagMessage, Any]]:
-    """The recorded messages of ``names`` (contract names, any namespace), decoded, in
-    log-time order: what ``rerun_decisions`` feeds to the soft sensor and MPC."""
+    """The recorded messages of ``names`` (contract names, any namespace), decoded.
+
+    They come in log-time order: what ``rerun_decisions`` feeds to the soft sensor and MPC.
+    """
     wanted = list(names)
     selected = [t.name for t in reader.summary.topics if any(_matches(n, t.name) for n in wanted)]
     for message in reader.messages(selected):
@@ -288,10 +304,12 @@ def recorded_inputs(reader: BagReader, names: Iterable[str] = RERUN_TOPICS
 
 
 def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, Any]:
-    """``deepforge replay --rerun``: re-run the soft sensor and the MPC offline on the recorded
-    inputs (``recorded_inputs``: IR frames and press events, in log-time order) through the
-    nodes' own logic (``deepforge_ros.graph.rerun``) and diff contours, fields and wait-time
-    commands against the recorded ones."""
+    """``deepforge replay --rerun``: re-run the soft sensor and the MPC offline on a bag.
+
+    The recorded inputs (``recorded_inputs``: IR frames and press events, in log-time order) go
+    through the nodes' own logic (``deepforge_ros.graph.rerun``), and the contours, fields and
+    wait-time commands are diffed against the recorded ones.
+    """
     from deepforge_ros.graph import auth
     from deepforge_ros.graph.rerun import RerunSettings, rerun
     from deepforge_ros.model.inference import SoftSensor
@@ -322,9 +340,14 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
 
 
 def camera_source(summary: BagSummary, selector: str | None) -> tuple[str, str] | None:
-    """``--camera-topic``: (recorded topic, namespace of the press it belongs to), or None for
-    the contract's ``ir_camera/image``. The press is the one whose namespace the topic lies in,
-    else the bag's only press; ValueError when no recorded topic or no single press fits."""
+    """Resolve ``--camera-topic`` to (recorded topic, namespace of the press it belongs to).
+
+    None stands for the contract's ``ir_camera/image``. The press is the one whose namespace
+    the topic lies in, else the bag's only press.
+
+    Raises:
+        ValueError: no recorded topic or no single press fits.
+    """
     if selector is None:
         return None
     recorded = [t.name for t in summary.topics if t.message_count > 0]
@@ -350,9 +373,12 @@ def _equality(value: float, unit: str = "") -> str:
 
 
 def _verdict(result: dict[str, Any]) -> str:
-    """"decisions identical": every recorded command's plan and fallback flag equal to the
+    """The verdict line of a re-run: whether its decisions are identical to the recorded ones.
+
+    "Decisions identical": every recorded command's plan and fallback flag equal to the
     re-run's and no recorded contour or field missing from it (their values are reported
-    separately, as exactly equal or with their largest difference)."""
+    separately, as exactly equal or with their largest difference).
+    """
     return "decisions identical" if result["identical"] else "DIFFERENT decisions"
 
 
@@ -384,6 +410,7 @@ def format_rerun(result: dict[str, Any]) -> str:
 
 
 def format_report(report: ReplayReport) -> str:
+    """The replay's report for a terminal: messages per topic, the clock, late subscribers."""
     lines = [f"replayed {report.bag} at rate {report.rate:g}: {sum(report.published.values())} "
              f"messages in {report.wall_s:.2f} s (bag duration {report.bag_duration_s:.2f} s), "
              f"/clock {report.clock}"
@@ -400,6 +427,12 @@ def format_report(report: ReplayReport) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Play the bag back, or re-run its decisions with ``--rerun``.
+
+    Exit status: 0 when all went well (and, with ``--rerun``, the decisions are identical and
+    applied as commanded), 1 for an unreadable or corrupt bag or a re-run that differs, 2 for
+    bad options, 130 when interrupted.
+    """
     try:
         reader = BagReader(args.bag)
     except BagError as error:

@@ -1,12 +1,15 @@
-"""`deepforge run`: the closed loop as a ROS 2 graph. The plant, soft sensor, MPC and recorder
-nodes each run as their own OS process on an isolated domain (loopback only) for one or more
-cycles of a scenario; the run is always recorded to ``bags/<run-id>/``; afterwards every process
-is stopped and the bag is read back into a per-cycle summary (and a PNG).
+"""`deepforge run`: the closed loop as a ROS 2 graph.
+
+The plant, soft sensor, MPC and recorder nodes each run as their own OS process on an isolated
+domain (loopback only) for one or more cycles of a scenario; the run is always recorded to
+``bags/<run-id>/``; afterwards every process is stopped and the bag is read back into a
+per-cycle summary (and a PNG).
 
 Commands are authenticated: each run gets a fresh Ed25519 key pair (``graph.auth``); the MPC
 signs with the private key (deleted after the run), the press trusts only the public key, which
 stays in the bag directory as ``controller.pub`` for the report and ``replay --rerun``.
-``--param mpc.signing_key='""' --param plant.command_public_keys='""'`` runs unauthenticated."""
+``--param mpc.signing_key='""' --param plant.command_public_keys='""'`` runs unauthenticated.
+"""
 
 from __future__ import annotations
 
@@ -25,8 +28,13 @@ CAMERA_NODES = ("plant", "soft_sensor", "recorder")  # every node that publishes
 
 
 def camera_remaps(camera_topic: str) -> dict[str, list[str]]:
-    """The remappings that put every node using the camera on ``camera_topic`` (none for the
-    default); ValueError, with the reason, for a name that is no valid ROS topic name."""
+    """The remappings that put every node using the camera on ``camera_topic``.
+
+    There are none for the default topic.
+
+    Raises:
+        ValueError: with the reason, for a name that is no valid ROS topic name.
+    """
     from rclpy.exceptions import InvalidTopicNameException
     from rclpy.validate_topic_name import validate_topic_name
 
@@ -41,6 +49,7 @@ def camera_remaps(camera_topic: str) -> dict[str, list[str]]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge run`` to its parser."""
     from deepforge_ros.control.closed_loop import SUITES
 
     parser.add_argument("--scenario", default="paper", choices=[*SUITES, "custom"],
@@ -70,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_param(text: str) -> tuple[str, str, Any]:
+    """Parse ``--param NODE.NAME=VALUE`` into (node, name, value), the value read as YAML.
+
+    Raises:
+        ValueError: the text is not of the form NODE.NAME=VALUE.
+    """
     import yaml
 
     key, sep, value = text.partition("=")
@@ -92,6 +106,11 @@ def bag_messages(bag: Path) -> Iterator[tuple[str, str, bytes, int]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the graph, record it and print the per-cycle summary.
+
+    Exit status: 0 when every cycle was quenched and every node stopped cleanly, 1 when not or
+    when no bag was written, 2 for bad options, 130 when interrupted.
+    """
     from deepforge_ros.io import run_report
     from deepforge_ros.isolation import claim_domain, clean_shared_memory, isolated_env
     from deepforge_ros.launching import NodeGraph

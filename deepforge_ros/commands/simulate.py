@@ -14,6 +14,7 @@ from deepforge_ros.spec import DEFAULT_SPEC_FILE, PartSpec, SpecError, load_spec
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge simulate`` to its parser."""
     parser.add_argument("--oven", type=float, default=1200.0, metavar="C",
                         help="oven temperature, C (1100-1300; default 1200)")
     parser.add_argument("--transport", type=float, default=10.0, metavar="S",
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def field_a_summary(grain_size_um: np.ndarray, spec: PartSpec) -> dict[str, Any]:
+    """JSON-ready verdict on a (21, 11) grain-size field: field A's sizes against the spec."""
     values = grain_size_um[spec.mask]
     return {
         "rows": list(spec.rows), "cols": list(spec.cols), "n_nodes": spec.n_nodes,
@@ -45,6 +47,7 @@ def field_a_summary(grain_size_um: np.ndarray, spec: PartSpec) -> dict[str, Any]
 
 
 def run(args: argparse.Namespace) -> int:
+    """Simulate the cycle and judge it on the spec; exit 2 on a bad spec or strategy."""
     from sim_plant.process import Plant, PlantSettings, Strategy
 
     try:

@@ -7,6 +7,7 @@ import json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``deepforge train`` to its parser."""
     parser.add_argument("--dataset", required=True, help="dataset .npz (deepforge dataset)")
     parser.add_argument("--output", required=True,
                         help="checkpoint file to write (.pt); <output>.resume.pt, .loss.csv and "
@@ -60,6 +61,7 @@ def parse_channel_weights(pairs: list[str]) -> tuple[float, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Train the soft sensor and print its metrics; exit 2 on a bad dataset or option."""
     from deepforge_ros.model.train import TrainSettings, history_paths, train
 
     try:
