@@ -25,6 +25,7 @@ from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description() -> LaunchDescription:
+    """The simulated cell of one press: the plant, soft sensor, MPC and recorder nodes."""
     defaults = os.path.join(get_package_share_directory("deepforge_ros"), "config",
                             "deepforge.yaml")
     ns = LaunchConfiguration("namespace")

@@ -1,2 +1,5 @@
-"""ROS 2 nodes of DeepForge: thin rclpy adapters over the libraries in ``deepforge_ros.graph``,
-``deepforge_ros.model``, ``deepforge_ros.control`` and ``sim_plant`` (its node lives there)."""
+"""ROS 2 nodes of DeepForge: thin rclpy adapters over the libraries.
+
+The libraries are ``deepforge_ros.graph``, ``deepforge_ros.model``, ``deepforge_ros.control``
+and ``sim_plant`` (the plant's node lives there).
+"""

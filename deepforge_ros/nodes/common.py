@@ -1,6 +1,9 @@
-"""What every DeepForge node shares: QoS from the topic contract, parameters declared with
-descriptors (defaults from ``config/deepforge.yaml``, validated at start and on every change),
-``/diagnostics`` and the Jazzy shutdown idiom."""
+"""What every DeepForge node shares.
+
+QoS from the topic contract, parameters declared with descriptors (defaults from
+``config/deepforge.yaml``, validated at start and on every change), ``/diagnostics`` and the
+Jazzy shutdown idiom.
+"""
 
 from __future__ import annotations
 
@@ -86,6 +89,7 @@ class Param:
     read_only: bool = False
 
     def reason_refused(self, value: Any) -> str | None:
+        """Why ``value`` is refused (outside the range, or by the check), or None."""
         if self.low is not None or self.high is not None:
             if isinstance(value, bool) or not isinstance(value, int | float):
                 return f"{self.name} must be a number, got {value!r}"
@@ -99,6 +103,7 @@ class Param:
         return f"{self.name} {reason}" if reason else None
 
     def descriptor(self, default: Any) -> ParameterDescriptor:
+        """The ROS parameter descriptor: description, read-only flag and typed range."""
         desc = ParameterDescriptor(name=self.name, description=self.description,
                                    read_only=self.read_only)
         if self.low is not None and self.high is not None:
@@ -127,6 +132,7 @@ class CountingPublisher:
         self._name = name
 
     def publish(self, msg: Any) -> None:
+        """Publish ``msg`` and count it."""
         self._publisher.publish(msg)
         self._counts[self._name] += 1
 
@@ -135,8 +141,10 @@ class CountingPublisher:
 
 
 class GcMonitor:
-    """Pauses of Python's garbage collector in this process (``gc.callbacks``), for
-    /diagnostics: a collection stops every callback of the node while it runs."""
+    """Pauses of Python's garbage collector in this process (``gc.callbacks``), for /diagnostics.
+
+    A collection stops every callback of the node while it runs.
+    """
 
     def __init__(self) -> None:
         self.collections = 0
@@ -156,11 +164,13 @@ class GcMonitor:
         self.max_pause_ms = max(self.max_pause_ms, pause)
 
     def values(self) -> dict[str, Any]:
+        """The counts and pauses as /diagnostics key-values."""
         return {"gc_collections": self.collections, "gc_max_pause_ms": f"{self.max_pause_ms:.2f}",
                 "gc_total_pause_ms": f"{self.total_pause_ms:.1f}",
                 "gc_frozen_objects": self.frozen_objects}
 
     def close(self) -> None:
+        """Stop watching the collector."""
         with contextlib.suppress(ValueError):
             gc.callbacks.remove(self._on_gc)
 
@@ -189,6 +199,7 @@ class DeepForgeNode(Node):
         self.gc = GcMonitor()
 
     def param(self, name: str) -> Any:
+        """The current value of a declared parameter."""
         return self.get_parameter(name).value
 
     def values(self) -> dict[str, Any]:
@@ -196,8 +207,10 @@ class DeepForgeNode(Node):
         return {name: self.get_parameter(name).value for name in self._params}
 
     def check_config(self, values: dict[str, Any]) -> str | None:
-        """Hook: why a combination of parameter values is refused (None = fine); runs at start
-        and before every change, on the values the change would produce."""
+        """Hook: why a combination of parameter values is refused (None = fine).
+
+        It runs at start and before every change, on the values the change would produce.
+        """
         return None
 
     def _on_set_parameters(self, changed: list[Parameter]) -> SetParametersResult:
@@ -224,13 +237,17 @@ class DeepForgeNode(Node):
 
     def subscription(self, topic: Topic, msg_type: Any, callback: Callable[[Any], None],
                      name: str | None = None, raw: bool = False) -> Any:
+        """A subscription with the contract's QoS (``name`` overrides the topic's name)."""
         return self.create_subscription(msg_type, name or topic.name, callback,
                                         qos_profile(topic.qos), raw=raw)
 
     def diagnose(self, level: int | bytes, message: str, values: dict[str, Any] | None = None,
                  what: str = "") -> None:
-        """Publish one status on /diagnostics (name ``<node>: <what>``, hardware id the
-        namespace, i.e. the press); the garbage collector's pauses are added to ``values``."""
+        """Publish one status on /diagnostics.
+
+        Its name is ``<node>: <what>`` and its hardware id the namespace, i.e. the press; the
+        garbage collector's pauses are added to ``values``.
+        """
         status = DiagnosticStatus()
         status.level = level if isinstance(level, bytes) else bytes([level])
         status.name = f"{self.get_fully_qualified_name()}{': ' + what if what else ''}"
@@ -244,9 +261,11 @@ class DeepForgeNode(Node):
         self._diagnostics.publish(array)
 
     def close(self) -> None:
-        """Release resources before the node is destroyed (subclasses finalize files, stop
-        threads, then call this). Logs what the node published, one JSON line on stdout, so a
-        run can be checked against its bag."""
+        """Release resources before the node is destroyed.
+
+        Subclasses finalize files, stop threads, then call this. Logs what the node published,
+        one JSON line on stdout, so a run can be checked against its bag.
+        """
         self.gc.close()
         print(f"published {json.dumps(dict(sorted(self.published.items())))}", flush=True)
 
@@ -269,12 +288,14 @@ def wants_help(args: Sequence[str] | None) -> bool:
 
 
 def freeze_startup_objects() -> int:
-    """Move everything allocated at start (rclpy, torch, scipy, the model: ~200 k objects) out of
-    the garbage collector's reach (``gc.freeze``) and return how many. They live as long as the
-    process, and a full collection that scans them pauses a node for 100-200 ms on this
+    """Move everything allocated at start out of the garbage collector's reach (``gc.freeze``).
+
+    That is rclpy, torch, scipy, the model: ~200 k objects; returns how many. They live as long
+    as the process, and a full collection that scans them pauses a node for 100-200 ms on this
     machine: a stroke-start decision caught by one would miss its latency budget. Later objects
     are collected as usual. (Counting the frozen objects walks all of them, 20 ms here: done
-    once, not per status.)"""
+    once, not per status.)
+    """
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()
@@ -296,8 +317,10 @@ _ROS_FLAGS_WITH_VALUE = ("-p", "--param", "-r", "--remap", "--params-file", "--l
 
 
 def ros_arguments(argv: Sequence[str]) -> list[str]:
-    """The words of every ``--ros-args`` section of ``argv`` (each up to ``--`` or the next
-    ``--ros-args``)."""
+    """The words of every ``--ros-args`` section of ``argv``.
+
+    Each section runs up to ``--`` or the next ``--ros-args``.
+    """
     words: list[str] = []
     inside = False
     for word in argv:
@@ -312,7 +335,9 @@ def ros_arguments(argv: Sequence[str]) -> list[str]:
 
 def params_file_problem(argv: Sequence[str]) -> str | None:
     """Why a ``--params-file`` of ``argv`` cannot be used (missing or unreadable), or None.
-    Checked before rcl sees it, to name the file instead of rcl's parser."""
+
+    Checked before rcl sees it, to name the file instead of rcl's parser.
+    """
     words = ros_arguments(argv)
     for flag, value in zip(words, [*words[1:], ""], strict=True):
         if flag != "--params-file" or not value or value in _ROS_FLAGS_WITH_VALUE:
@@ -326,8 +351,11 @@ def params_file_problem(argv: Sequence[str]) -> str | None:
 
 
 def describe_rcl_argument_error(text: str) -> str:
-    """One line for rcl's error about a malformed ROS argument: the argument and the form it
-    must have (rcl's lexer positions and source locations left out)."""
+    """One line for rcl's error about a malformed ROS argument.
+
+    It names the argument and the form it must have (rcl's lexer positions and source
+    locations left out).
+    """
     text = " ".join(text.split())
     text = text.removeprefix("failed to initialize rcl: ")
     if match := _RCL_TRAILING.search(text):
@@ -345,8 +373,10 @@ def describe_rcl_argument_error(text: str) -> str:
 
 def _init_rclpy(argv: list[str]) -> str | None:
     """``rclpy.init(args=argv)``; returns the one-line reason when rcl refuses the arguments.
+
     rcl also logs its own "Failed to parse global arguments" to stderr (file descriptor 2,
-    from C): that is held back while rcl parses and shown only when the init succeeded."""
+    from C): that is held back while rcl parses and shown only when the init succeeded.
+    """
     sys.stderr.flush()
     saved = os.dup(2)
     with tempfile.TemporaryFile() as captured:
@@ -374,8 +404,10 @@ def _init_rclpy(argv: list[str]) -> str | None:
 def run_node(factory: Callable[[], DeepForgeNode], args: Sequence[str] | None = None,
              help_text: str = "") -> int:
     """The Jazzy idiom: init, spin until Ctrl-C / SIGTERM / external shutdown, then clean up.
+
     ``--help`` prints ``help_text``. A malformed ROS argument, a refused parameter or a failed
-    start is printed as one clear line and exits with status 2."""
+    start is printed as one clear line and exits with status 2.
+    """
     if help_text and wants_help(args):
         print(help_text)
         return 0

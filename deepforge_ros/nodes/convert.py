@@ -31,6 +31,7 @@ from deepforge_ros.ir.image import encode_raw_counts
 
 
 def to_stamp(ns: int) -> Time:
+    """A ``builtin_interfaces/Time`` from nanoseconds."""
     return Time(sec=int(ns // NS), nanosec=int(ns % NS))
 
 
@@ -40,6 +41,7 @@ def _f32(values: npt.ArrayLike) -> array.array[float]:
 
 
 def event_to_msg(event: Event, frame_id: str = "press") -> PressEvent:
+    """Encode a press event as a ``PressEvent`` message."""
     msg = PressEvent()
     msg.header.stamp = to_stamp(event.stamp_ns)
     msg.header.frame_id = frame_id
@@ -57,6 +59,7 @@ def event_to_msg(event: Event, frame_id: str = "press") -> PressEvent:
 
 
 def contour_to_msg(contour: Contour, frame_id: str = "ir_camera") -> SurfaceTemperature:
+    """Encode a contour as a ``SurfaceTemperature`` message (detail cut to 500 characters)."""
     msg = SurfaceTemperature()
     msg.header.stamp = to_stamp(contour.stamp_ns)
     msg.header.frame_id = frame_id
@@ -70,6 +73,7 @@ def contour_to_msg(contour: Contour, frame_id: str = "ir_camera") -> SurfaceTemp
 
 
 def fields_to_msg(fields: Fields, frame_id: str = "workpiece") -> MicrostructureField:
+    """Encode the six fields as a ``MicrostructureField`` message (float32, 21 x 11 grid)."""
     msg = MicrostructureField()
     msg.header.stamp = to_stamp(fields.stamp_ns)
     msg.header.frame_id = frame_id
@@ -84,6 +88,7 @@ def fields_to_msg(fields: Fields, frame_id: str = "workpiece") -> Microstructure
 
 
 def command_to_msg(command: Command, frame_id: str = "press") -> WaitTimeCommand:
+    """Encode a wait-time command as a ``WaitTimeCommand`` message, its signature included."""
     msg = WaitTimeCommand()
     msg.header.stamp = to_stamp(command.stamp_ns)
     msg.header.frame_id = frame_id
@@ -126,6 +131,7 @@ def temperature_image(temperature_c: npt.NDArray[np.floating], stamp: int, encod
 
 
 def rgb_image(rgb: npt.NDArray[np.uint8], stamp: int, frame_id: str = "workpiece") -> Image:
+    """An ``rgb8`` ``sensor_msgs/Image`` of an (H, W, 3) array, stamped ``stamp`` (ns)."""
     msg = Image()
     msg.header.stamp = to_stamp(stamp)
     msg.header.frame_id = frame_id
@@ -138,5 +144,6 @@ def rgb_image(rgb: npt.NDArray[np.uint8], stamp: int, frame_id: str = "workpiece
 
 
 def image_fields(msg: Image) -> dict[str, Any]:
+    """The fields of an ``Image`` message that a decoder needs, as plain values."""
     return {"encoding": msg.encoding, "height": int(msg.height), "width": int(msg.width),
             "step": int(msg.step), "is_bigendian": bool(msg.is_bigendian), "data": msg.data}

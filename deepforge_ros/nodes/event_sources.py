@@ -38,6 +38,7 @@ class EventSourceMonitor:
         return sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos)
 
     def values(self) -> dict[str, Any]:
+        """/diagnostics key-values: publisher count, the tracker's anomaly counts, idle cycles."""
         return {"event_publishers": len(self.publishers()), **self.tracker.anomalies,
                 "announced_never_started": len(self.tracker.idle)}
 

@@ -56,6 +56,8 @@ PARAMS = (
 
 
 class MPCNode(DeepForgeNode):
+    """The controller node: ``Decider`` over ``WaitTimeMPC``, adapted to ROS (module docstring)."""
+
     def __init__(self) -> None:
         super().__init__(topics.MPC_NODE, PARAMS)
         key_file = str(self.param("signing_key"))
@@ -82,8 +84,10 @@ class MPCNode(DeepForgeNode):
                                   else "unsigned"))
 
     def _warm_up(self) -> None:
-        """One throw-away decision, so the first real one does not pay for torch's lazy
-        initialization (hundreds of ms)."""
+        """Make one throw-away decision, so the first real one does not pay for warming up.
+
+        Torch's lazy initialization costs hundreds of ms.
+        """
         import numpy as np
 
         from deepforge_ros.control.mpc import History
@@ -103,6 +107,7 @@ class MPCNode(DeepForgeNode):
                            use_margin=bool(v["use_margin"]))
 
     def check_config(self, values: dict[str, Any]) -> str | None:
+        """Refuse parameter values that make no valid controller settings or spec."""
         try:
             self._settings(values)
         except (ValueError, OSError) as error:
@@ -113,6 +118,7 @@ class MPCNode(DeepForgeNode):
         self.decider.mpc.settings = self._settings(self.values())
 
     def on_event(self, msg: PressEvent) -> None:
+        """A press event: send the commands of the decisions it completes."""
         try:
             event = convert.event_from_msg(msg)
         except ValueError as error:
@@ -121,9 +127,11 @@ class MPCNode(DeepForgeNode):
         self._send(self.decider.on_event(event))
 
     def on_contour(self, msg: SurfaceTemperature) -> None:
+        """A contour: send the commands of the decisions it completes."""
         self._send(self.decider.on_contour(convert.contour_from_msg(msg)))
 
     def on_fields(self, msg: MicrostructureField) -> None:
+        """The soft sensor's fields: keep the predicted largest grain in field A (diagnostics)."""
         try:
             fields = convert.fields_from_msg(msg)
         except ValueError as error:
@@ -165,6 +173,7 @@ class MPCNode(DeepForgeNode):
                 **self.counts}
 
     def on_diagnostics(self) -> None:
+        """Publish the node's status (a fallback plan warns) and the event sources' status."""
         last = self.last
         if last is not None and last.fallback:
             self.diagnose(WARN, f"last plan was a fallback: {last.detail}", self._values())
@@ -179,6 +188,7 @@ class MPCNode(DeepForgeNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run ``mpc_node``; returns the exit status."""
     help_text = usage("mpc_node", topics.MPC_NODE, PARAMS, __doc__ or "")
     return run_node(MPCNode, args, help_text)
 

@@ -1,5 +1,6 @@
-"""``recorder_node``: every topic of the graph, as received (raw CDR), into a rosbag2-compatible
-MCAP bag (``deepforge_ros.io.bag``).
+"""``recorder_node``: every topic of the graph, as received (raw CDR), into a bag.
+
+The bag is a rosbag2-compatible MCAP bag (``deepforge_ros.io.bag``).
 
 Subscribes with ``raw=True`` to each topic of ``graph.topics.TOPICS`` (relative names resolve
 in the node's namespace, so one recorder per press; ``/clock`` and ``/diagnostics`` are
@@ -88,9 +89,11 @@ def _check_extra_topics(value: Any) -> str | None:
 
 
 def receive_qos(spec: QosSpec, type_name: str) -> QosSpec:
-    """What the recorder requests for a topic of ``type_name`` offered with ``spec``: the same
-    reliability and durability (so a transient-local history reaches it), a deeper queue, and
-    no deadline (a requested deadline would refuse publishers that promise none)."""
+    """The QoS the recorder requests for a topic of ``type_name`` offered with ``spec``.
+
+    The same reliability and durability (so a transient-local history reaches it), a deeper
+    queue, and no deadline (a requested deadline would refuse publishers that promise none).
+    """
     floor = MIN_RECEIVE_DEPTH_IMAGES if type_name in IMAGE_TYPES else MIN_RECEIVE_DEPTH
     return QosSpec(spec.reliability, spec.durability, max(spec.depth, floor))
 
@@ -162,9 +165,12 @@ class RecorderNode(DeepForgeNode):
         return cast(Callable[[Any], None], on_message)
 
     def record(self, topic: str, data: bytes, info: dict[str, Any]) -> None:
-        """Write one received message. The log time is the receive time on the node's clock
-        (system time, or sim time with use_sim_time), never before the previous one: readers
-        of an unfinalized file expect log times in file order."""
+        """Write one received message.
+
+        The log time is the receive time on the node's clock (system time, or sim time with
+        use_sim_time), never before the previous one: readers of an unfinalized file expect
+        log times in file order.
+        """
         if self._failure is not None:
             self.dropped += 1
             return
@@ -214,6 +220,7 @@ class RecorderNode(DeepForgeNode):
         return values
 
     def on_diagnostics(self) -> None:
+        """Publish the recording's status: ERROR once it stopped, WARN while nothing came."""
         if self._failure is not None:
             values = {"path": str(self.bag.path), "messages_in_bag": (
                 self._summary.message_count if self._summary else 0),
@@ -227,8 +234,10 @@ class RecorderNode(DeepForgeNode):
         self.diagnose(level, text, self.status_values(), "bag")
 
     def close(self) -> None:
-        """Finalize the bag (idempotent). Runs after the context is shut down, so it only
-        touches the file, never the graph."""
+        """Finalize the bag (idempotent).
+
+        Runs after the context is shut down, so it only touches the file, never the graph.
+        """
         if not hasattr(self, "bag"):
             return
         if self._failure is not None:
@@ -254,6 +263,7 @@ class RecorderNode(DeepForgeNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run ``recorder_node``; returns the exit status."""
     return run_node(RecorderNode, args, usage("recorder_node", topics.RECORDER_NODE, PARAMS,
                                                 __doc__ or ""))
 

@@ -86,6 +86,8 @@ RATE_WINDOW_S = 10.0  # frame rate on /diagnostics: frames received in the last 
 
 
 class SoftSensorNode(DeepForgeNode):
+    """The soft sensor node: ``Estimator`` adapted to ROS (see the module docstring)."""
+
     def __init__(self) -> None:
         super().__init__(topics.SOFT_SENSOR_NODE, PARAMS)
         path = self.param("checkpoint") or None
@@ -152,6 +154,7 @@ class SoftSensorNode(DeepForgeNode):
                 background_max_c=float(v["background_max_c"])))
 
     def check_config(self, values: dict[str, Any]) -> str | None:
+        """Refuse parameter values that make no valid extraction or input-guard settings."""
         try:
             self._extraction(values)
         except ValueError as error:
@@ -172,6 +175,11 @@ class SoftSensorNode(DeepForgeNode):
 
     # ------------------------------------------------------------------ callbacks
     def on_image(self, msg: Image) -> None:
+        """An IR frame: decode it to C and hand it to the estimator; publish what that makes due.
+
+        A frame that cannot be decoded, or reads outside the physical range, is rejected and
+        counted.
+        """
         self.counts["frames"] += 1
         self.last_frame_wall = time.monotonic()
         self.frame_walls.append(self.last_frame_wall)
@@ -194,6 +202,7 @@ class SoftSensorNode(DeepForgeNode):
                                               clock_ns=self._clock_ns()), [])
 
     def on_event(self, msg: PressEvent) -> None:
+        """A press event: publish the contours and fields it makes due."""
         try:
             event = convert.event_from_msg(msg)
         except ValueError as error:
@@ -204,6 +213,7 @@ class SoftSensorNode(DeepForgeNode):
         self._publish(contours, fields)
 
     def on_poll(self) -> None:
+        """Timer: publish the contours of stroke starts whose frame came or whose grace ended."""
         self._publish(self.estimator.poll(), [])
 
     def _publish(self, contours: list[Contour], fields: list[Fields]) -> None:
@@ -243,6 +253,7 @@ class SoftSensorNode(DeepForgeNode):
                 **self.estimator.counts, **self.sources.values()}
 
     def on_diagnostics(self) -> None:
+        """Publish the node's status (a silent camera, rejected frames, implausible contours)."""
         now = time.monotonic()
         silent = now - (self.last_frame_wall or self.started_wall)
         never = "no IR frame received since start" if self.last_frame_wall is None else ""
@@ -266,6 +277,7 @@ class SoftSensorNode(DeepForgeNode):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run ``soft_sensor_node``; returns the exit status."""
     help_text = usage("soft_sensor_node", topics.SOFT_SENSOR_NODE, PARAMS, __doc__ or "")
     return run_node(SoftSensorNode, args, help_text)
 
