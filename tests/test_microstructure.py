@@ -22,9 +22,11 @@ from sim_plant.microstructure import (
     initial_state,
     quench,
 )
+from sim_plant.process import Plant
 
-# The laws are checked against the starting values of docs/material.md, not the shipped calibration
-# (docs/calibration.md moves some [A] constants): pin them here.
+# Most laws are checked here against the starting values of docs/material.md (a_srx 1.15e-14, the
+# metadynamic branch on), which exercise every branch; the shipped calibration (docs/calibration.md
+# moves some [A] constants), the one the plant forges with, is checked at the end of this file.
 M = Material(recrystallization=replace(DEFAULT_MATERIAL.recrystallization,
                                        a_srx_s_per_um2=1.15e-14, metadynamic=True))
 LAW = M.recrystallization
@@ -284,3 +286,74 @@ def test_vectorized_points_match_single_point_runs() -> None:
         history(one, np.array([temps[i] - 30.0]))
         assert one.grain_size_um[0] == pytest.approx(many.grain_size_um[i], rel=1e-13)
         assert one.mode[0] == many.mode[i]
+
+
+# --------------------------------------------------------------------------- shipped calibration
+# The constants the plant uses (DEFAULT_MATERIAL, the default of every law and of Plant), written
+# out: the shipped soft sensor is trained on them, so a change must fail here and be deliberate.
+SHIPPED_A_SRX = 3.45e-14  # s/um2
+
+
+def t05_shipped(strain: float, d0_um: float, temperature_c: float) -> float:
+    t_k = temperature_c + 273.15
+    return float(SHIPPED_A_SRX * strain**-2.5 * d0_um**2 * np.exp(230e3 / (R * t_k)))
+
+
+def test_shipped_constants_are_the_calibrated_ones() -> None:
+    law = DEFAULT_MATERIAL.recrystallization
+    assert Plant().material is DEFAULT_MATERIAL
+    assert law.a_srx_s_per_um2 == SHIPPED_A_SRX and law.metadynamic is False
+    assert (law.strain_exponent, law.grain_exponent, law.q_srx_j_per_mol, law.avrami_n) == (
+        -2.5, 2.0, 230e3, 1.5)
+    assert (law.d_srx_coeff, law.d_srx_grain_exponent, law.d_min_um, law.min_strain) == (
+        0.5, 0.67, 15.0, 0.05)
+    assert (law.gg_exponent, law.k_gg_um4_per_s, law.q_gg_j_per_mol) == (4.0, 1.0e19, 400e3)
+    assert law.complete_fraction == 0.95
+    assert (DEFAULT_MATERIAL.initial_grain_size_um, DEFAULT_MATERIAL.ms_c,
+            DEFAULT_MATERIAL.ar3_c) == (70.0, 392.0, 780.0)
+
+
+def test_shipped_t05_is_half_a_second_at_1200_c_and_nine_at_1000_c() -> None:
+    """The calibration's statement (material.py, docs/calibration.md) for eps 0.3, d0 70 um."""
+    law = DEFAULT_MATERIAL.recrystallization
+    for temp_c, stated in ((1200.0, 0.5), (1000.0, 9.0)):
+        t05 = float(law.t05_s(np.array(0.3), np.array(70.0), np.array(temp_c + 273.15)))
+        assert t05 == pytest.approx(t05_shipped(0.3, 70.0, temp_c), rel=1e-12)
+        assert t05 == pytest.approx(stated, rel=0.06)  # hand: 0.49 s and 9.4 s
+
+
+def test_shipped_srx_and_growth_follow_the_closed_forms() -> None:
+    """Default material throughout: stroke, isothermal SRX at three temperatures, growth."""
+    temps = np.array([1000.0, 1100.0, 1200.0])
+    state = apply_stroke(initial_state(3), 0.3, 1.0, temps)
+    assert state.mode.tolist() == [RestorationMode.STATIC] * 3
+    d_srx = 0.5 * 70.0**0.67 / 0.3
+    np.testing.assert_allclose(state.d_srx_um, d_srx, rtol=1e-12)
+    t05 = np.array([t05_shipped(0.3, 70.0, t) for t in temps])
+    t95 = t05 * i95()
+    dt, elapsed = 0.01, 0.0
+    for k in range(1, 1501):
+        advance(state, dt, temps)
+        elapsed = k * dt
+        if k % 150 == 0:
+            x = x_closed(elapsed / t05)
+            np.testing.assert_allclose(state.recrystallized_fraction, x, rtol=0, atol=1e-9)
+            rate = np.array([gg_rate(t) for t in temps])
+            d_rex = (d_srx**4 + np.maximum(elapsed - t95, 0.0) * rate) ** 0.25
+            np.testing.assert_allclose(state.grain_size_um, x * d_rex + (1 - x) * 70.0,
+                                       rtol=1e-9)
+    # 15 s: complete and growing at 1200 C, about half at 1000 C (t05 = 9.4 s).
+    assert state.recrystallized_fraction[2] > 0.999 and state.grain_size_um[2] > d_srx + 5.0
+    assert 0.5 < state.recrystallized_fraction[0] < 0.9
+
+
+def test_shipped_law_stays_static_where_the_metadynamic_branch_would_apply() -> None:
+    temp, rate, strain = 1000.0, 0.1, 0.6
+    z = rate * np.exp(380e3 / (R * (temp + 273.15)))
+    assert 0.8 * 4.9e-4 * 70.0**0.5 * z**0.15 < strain  # beyond eps_c
+    state = apply_stroke(initial_state(1), strain, rate, temp)
+    assert state.mode[0] == RestorationMode.STATIC
+    assert state.d_srx_um[0] == pytest.approx(max(0.5 * 70.0**0.67 / strain, 15.0), rel=1e-12)
+    advance_history(state, [(0.5, temp)] * 10)
+    t05 = t05_shipped(strain, 70.0, temp)
+    assert state.recrystallized_fraction[0] == pytest.approx(x_closed(5.0 / t05), abs=1e-9)
