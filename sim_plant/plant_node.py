@@ -107,6 +107,12 @@ PARAMS = (
 
 
 class PlantNode(DeepForgeNode):
+    """The press cell node: ``PressCycle`` on the FE plant, adapted to ROS (module docstring).
+
+    The node is also the cycle's output: ``clock``, ``event``, ``frame``, ``truth`` and
+    ``no_command`` publish what the cycle reports.
+    """
+
     def __init__(self) -> None:
         super().__init__(topics.PLANT_NODE, PARAMS)
         from sim_plant.process import Plant
@@ -156,6 +162,7 @@ class PlantNode(DeepForgeNode):
                            float(v["default_wait_s"]))
 
     def check_config(self, values: dict[str, Any]) -> str | None:
+        """Refuse invalid press limits and an ``expected_nodes`` that is not a list of names."""
         try:
             self._limits(values)
         except ValueError as error:
@@ -173,6 +180,7 @@ class PlantNode(DeepForgeNode):
                              float(self.param("command_timeout_s")))
 
     def scenarios(self) -> list[Scenario]:
+        """The scenarios to run: a named suite, or the one the ``custom`` parameters describe."""
         name = self.param("scenario")
         if name != "custom":
             return list(SUITES[name]())
@@ -184,6 +192,7 @@ class PlantNode(DeepForgeNode):
 
     # ------------------------------------------------------------------ commands
     def on_command(self, msg: WaitTimeCommand) -> None:
+        """A wait-time command: offer it to the cycle; a rejection is counted and reported."""
         command = convert.command_from_msg(msg)
         self.counts["commands"] += 1
         offer = self.cycle.offer(command)
@@ -202,20 +211,24 @@ class PlantNode(DeepForgeNode):
 
     # ------------------------------------------------------------------ ports of the cycle
     def clock(self, stamp_ns: int) -> None:
+        """Publish the sim time on /clock."""
         msg = Clock()
         msg.clock = convert.to_stamp(stamp_ns)
         self.clock_pub.publish(msg)
 
     def event(self, event: Event) -> None:
+        """Publish a press event."""
         self.event_pub.publish(convert.event_to_msg(event, self.press))
 
     def frame(self, camera: Any, state: Any, stamp_ns: int) -> None:
+        """Render the workpiece's surface through the camera and publish the IR frame."""
         image = camera.render_plant(self.plant.mesh, state.coords, state.temperature_c)
         self.image_pub.publish(convert.temperature_image(
             image, stamp_ns, str(self.param("image_encoding")),
             float(self.param("raw_scale")), float(self.param("raw_offset"))))
 
     def truth(self, workpiece_id: str, k: int, state: Any, stamp_ns: int) -> None:
+        """Publish the true fields at the end of wait k (with ``publish_ground_truth``)."""
         if self.param("publish_ground_truth"):
             self.truth_pub.publish(convert.fields_to_msg(Fields(
                 stamp_ns, workpiece_id, k, Source.GROUND_TRUTH, GROUND_TRUTH_MODEL_ID,
@@ -283,6 +296,7 @@ class PlantNode(DeepForgeNode):
                 "last_rejection": self.last_rejection}
 
     def no_command(self, workpiece: str, k: int, wait_s: float, detail: str) -> None:
+        """Wait k ran without a command for it: count it and warn."""
         self.counts["waits_without_command"] += 1
         text = f"{workpiece} wait {k} ran {wait_s:g} s {detail}"
         self.get_logger().warning(text)
@@ -297,8 +311,11 @@ class PlantNode(DeepForgeNode):
         super().diagnose(level, message, values, what)
 
     def graph_check(self) -> str:
-        """What is wrong with the command path's graph ("" = nothing): more than one publisher
-        of the press's command topic, or more than one node with the controller's name."""
+        """What is wrong with the command path's graph ("" = nothing).
+
+        More than one publisher of the press's command topic, or more than one node with the
+        controller's name.
+        """
         problems = []
         publishers = self.get_publishers_info_by_topic(self.command_topic)
         if len(publishers) > 1:
@@ -313,6 +330,7 @@ class PlantNode(DeepForgeNode):
         return "; ".join(problems)
 
     def on_diagnostics(self) -> None:
+        """Check the command path's graph and publish the press's status."""
         problem = self.graph_check()
         if problem != self.graph_problem:
             if problem:
@@ -330,6 +348,7 @@ class PlantNode(DeepForgeNode):
                       self._values())
 
     def close(self) -> None:
+        """Stop the cycle's worker thread (waking it), then close the node."""
         self.stop.set()
         with self.cycle.lock:
             self.cycle.lock.notify_all()
@@ -346,6 +365,7 @@ def _three(value: float) -> tuple[float, float, float]:
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run ``plant_node``; returns the exit status."""
     help_text = usage("plant_node", topics.PLANT_NODE, PARAMS, __doc__ or "")
     return run_node(PlantNode, args, help_text)
 
