@@ -130,7 +130,7 @@ def test_the_stroke_solver_forges_with_this_law() -> None:
     assert strain == pytest.approx(0.3, rel=1e-3)
 
 
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "sigma jumps by 3.0 % at eps_p: the transient reaches 1 - 0.6 exp(-3) = 0.970 sigma_p "
     "and the curve is capped at sigma_p beyond (material.py, flow_stress_mpa)"))
 def test_flow_curve_is_continuous_at_the_peak_strain() -> None:
@@ -141,7 +141,7 @@ def test_flow_curve_is_continuous_at_the_peak_strain() -> None:
         assert below == pytest.approx(at, rel=1e-3)
 
 
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "a_p = 4.9e-4 is Sellars' C-Mn peak-strain coefficient, fitted with Z built from "
     "Q_def = 312 kJ/mol; the law builds Z with Q = 380 kJ/mol: eps_p(1000 C, 3/s, 70 um) = 1.05 "
     "against 0.40 from Sellars' own pair (2.6x)"))
