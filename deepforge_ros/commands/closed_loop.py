@@ -89,6 +89,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         forced = None if args.forced_first_wait < 0 else args.forced_first_wait
         scenarios = [scenario_from_options(args.oven, args.transport, forced, args.ir_noise)]
+    from deepforge_ros.provenance import provenance
+
+    # The code and model the run starts with (a long suite must not name a later commit).
+    started = provenance(
+        model_id=predictor.model_id if predictor is not None else None,
+        dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
+                        if predictor is not None else None),
+        command="deepforge closed-loop " + " ".join(sys.argv[2:]))
     try:
         with cluster(args.workers, args.scheduler) as client:
             report = run_suite(loop, scenarios, list(args.controllers), client=client,
@@ -97,13 +105,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"deepforge closed-loop: {error}", file=sys.stderr)
         return 2
     if args.output:
-        from deepforge_ros.provenance import provenance
-
-        report["provenance"] = provenance(
-            model_id=predictor.model_id if predictor is not None else None,
-            dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
-                            if predictor is not None else None),
-            command="deepforge closed-loop " + " ".join(sys.argv[2:]))
+        report["provenance"] = started
         save_report(report, args.output)
     if args.plot:
         from deepforge_ros.control.figures import plot_corrections
