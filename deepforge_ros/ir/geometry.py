@@ -163,7 +163,7 @@ class _SilhouetteModel:
       (below) them are searched: about half the slices on a barrel, a few on a cylinder.
     * Every data row of the Jacobian has 6 non-zeros (v0, the top face and the 4 spline
       coefficients of its slice), so the Jacobian is never formed: ``normal_equations``
-      accumulates J^T J and J^T r from them for ``_levenberg_marquardt``.
+      accumulates J^T J and J^T r from them for ``solver.levenberg_marquardt``.
     """
 
     def __init__(self, y_rows: FloatArray, w_rows: FloatArray, d_top: FloatArray,
