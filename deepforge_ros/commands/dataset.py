@@ -16,6 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, required=True, help="seed of the Latin hypercube")
     parser.add_argument("--output", required=True, help="output .npz file")
     add_cluster_arguments(parser, default_workers=os.cpu_count() or 1)
+    parser.add_argument("--chunk-size", type=int, default=None,
+                        help="cycles per task and chunk file (default 10; smaller chunks even "
+                             "out the end of a run on many workers)")
     parser.add_argument("--keep-parts", action="store_true",
                         help="keep the per-chunk files after merging")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -25,15 +28,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Generate (or resume) the dataset; exit 2 on bad options or a cluster error."""
     from deepforge_ros.parallel import ClusterError
-    from sim_plant.dataset import generate
+    from sim_plant.dataset import CHUNK_SIZE, generate
 
     if args.cycles < 1:
         print(f"deepforge dataset: --cycles must be >= 1, got {args.cycles}", file=sys.stderr)
         return 2
+    chunk_size = CHUNK_SIZE if args.chunk_size is None else args.chunk_size
+    if chunk_size < 1:
+        print(f"deepforge dataset: --chunk-size must be >= 1, got {chunk_size}",
+              file=sys.stderr)
+        return 2
     try:
         meta = generate(args.output, args.cycles, args.seed, workers=args.workers,
                         progress=not args.no_progress, keep_parts=args.keep_parts,
-                        scheduler=args.scheduler)
+                        scheduler=args.scheduler, chunk_size=chunk_size)
     except (ClusterError, ValueError) as error:  # unreachable cluster, parts of another dataset
         print(f"deepforge dataset: {error}", file=sys.stderr)
         return 2
