@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 5995871417
+    nanoseconds: 10999695844
   starting_time:
-    nanoseconds_since_epoch: 1797156787540046020
-  message_count: 54
+    nanoseconds_since_epoch: 1797498785808468052
+  message_count: 68
   topics_with_message_count:
     - topic_metadata:
         name: /press1/ir_camera/image
@@ -115,7 +115,7 @@ rosbag2_bagfile_information:
               sec: 9223372036
               nsec: 854775807
             avoid_ros_namespace_conventions: false
-        type_description_hash: RIHS01_e6a4b11a1cd20c02b33dbbce2ba1398ace6a70ea63bec3d9ff92ee19b6f089f7
+        type_description_hash: RIHS01_795f6ee583141def8773f53a18813be7aebaebf4ec34a6cfb259e536ad09edeb
       message_count: 3
     - topic_metadata:
         name: /press1/plant/ground_truth/fields
@@ -182,7 +182,7 @@ rosbag2_bagfile_information:
               nsec: 854775807
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-      message_count: 17
+      message_count: 31
     - topic_metadata:
         name: /clock
         type: rosgraph_msgs/msg/Clock
@@ -208,15 +208,15 @@ rosbag2_bagfile_information:
   compression_format: ""
   compression_mode: ""
   relative_file_paths:
-    - 20261213T101305Z-98b1_0.mcap
+    - 20261217T091302Z-7a71_0.mcap
   files:
-    - path: 20261213T101305Z-98b1_0.mcap
+    - path: 20261217T091302Z-7a71_0.mcap
       starting_time:
-        nanoseconds_since_epoch: 1797156787540046020
+        nanoseconds_since_epoch: 1797498785808468052
       duration:
-        nanoseconds: 5995871417
-      message_count: 54
+        nanoseconds: 10999695844
+      message_count: 68
   custom_data:
     deepforge_ros/namespace: /press1
-    deepforge_ros/run_id: 20261213T101305Z-98b1
+    deepforge_ros/run_id: 20261217T091302Z-7a71
   ros_distro: jazzy
