@@ -49,12 +49,7 @@ LAYERS: tuple[tuple[str, int], ...] = (
 # Same-layer imports that follow the design: io reads recorded graph data.
 SAME_LAYER_ALLOWED = {("deepforge_ros.io", "deepforge_ros.graph")}
 # Known, documented exceptions (each one names why).
-EXCEPTIONS = {
-    # Reads recorded CDR with rclpy's deserializer: rosbags' strict one refuses bags recorded
-    # with an earlier WaitTimeCommand definition (bags/sample); decoding with the bag's own
-    # recorded schemas would lift this.
-    ("deepforge_ros.io.run_report", "rclpy"),
-}
+EXCEPTIONS: set[tuple[str, str]] = set()
 
 
 def _module_name(path: Path) -> str:

@@ -34,3 +34,44 @@ def test_the_sample_holds_the_paper_case_restored_by_the_mpc() -> None:
     assert [cycle.commands[k].wait_time_s for k in (2, 3)] == [cycle.applied_waits_s[k]
                                                              for k in (2, 3)]
     assert load_spec().met(cycle.truth[3].data[layout.GRAIN_SIZE])
+
+
+OLDER = Path(__file__).resolve().parent / "data" / "bag_unsigned_commands"
+
+
+def test_a_bag_of_an_earlier_message_version_is_read_by_its_own_definitions() -> None:
+    """A run recorded before WaitTimeCommand carried a signature (the sample as it shipped
+    before, with ``MSG: pkg/msg/Type`` headers) still reads: by the bag's recorded definitions,
+    its commands decode as unsigned and the report shows the run as it was."""
+    from deepforge_ros.io.bag import bag_decoder
+
+    [press] = run_report.read_run(bag_messages(OLDER), None, bag_decoder(OLDER)).values()
+    [cycle] = press.cycles.values()
+    assert [cycle.applied_waits_s[k] for k in (1, 2, 3)] == [30.0, 5.0, 20.0]
+    assert [cycle.commands[k].wait_time_s for k in (1, 2, 3)] == [5.0, 5.0, 20.0]
+    assert all(cycle.commands[k].key_id == "" and cycle.commands[k].signature == b""
+               for k in (1, 2, 3))
+    assert load_spec().met(cycle.truth[3].data[layout.GRAIN_SIZE])
+
+
+def test_the_installed_definitions_do_not_fit_the_earlier_bag() -> None:
+    """Why the recorded definitions matter: decoding the earlier bag's commands by today's
+    installed WaitTimeCommand fails with one clear error instead of garbage."""
+    import pytest
+
+    from deepforge_ros.io.bag import BagError, MessageDecoder
+
+    decode = MessageDecoder()
+    [(type_name, data), *_] = [(t, d) for _, t, d, _ in bag_messages(OLDER)
+                               if t.endswith("WaitTimeCommand")]
+    with pytest.raises(BagError, match="WaitTimeCommand message does not decode"):
+        decode(type_name, data)
+
+
+def test_the_earlier_bag_reruns_identically() -> None:
+    import subprocess
+
+    done = subprocess.run(["deepforge", "replay", str(OLDER), "--rerun"], capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "decisions identical" in done.stdout

@@ -282,25 +282,22 @@ RERUN_TOPICS: tuple[str, ...] = (topics.IR_IMAGE.name, topics.PRESS_EVENTS.name,
                                  topics.WAIT_TIME_CMD.name, topics.GROUND_TRUTH.name)
 
 
-def decode(message: BagMessage) -> Any:
-    """The rclpy message object of a recorded message."""
-    from rclpy.serialization import deserialize_message
-
-    from deepforge_ros.io.msg_types import message_class
-
-    return deserialize_message(message.data, message_class(message.type))
-
-
 def recorded_inputs(reader: BagReader, names: Iterable[str] = RERUN_TOPICS
                     ) -> Iterator[tuple[BagMessage, Any]]:
     """The recorded messages of ``names`` (contract names, any namespace), decoded.
 
+    Each is decoded by the definition the bag recorded for its type, so bags of earlier message
+    versions re-run too.
+
     They come in log-time order: what ``rerun_decisions`` feeds to the soft sensor and MPC.
     """
+    from deepforge_ros.io.bag import MessageDecoder
+
+    decode = MessageDecoder(reader.definitions())  # the bag's own message versions
     wanted = list(names)
     selected = [t.name for t in reader.summary.topics if any(_matches(n, t.name) for n in wanted)]
     for message in reader.messages(selected):
-        yield message, decode(message)
+        yield message, decode(message.type, message.data)
 
 
 def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, Any]:

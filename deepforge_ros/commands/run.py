@@ -112,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     when no bag was written, 2 for bad options, 130 when interrupted.
     """
     from deepforge_ros.io import run_report
+    from deepforge_ros.io.bag import bag_decoder
     from deepforge_ros.isolation import claim_domain, clean_shared_memory, isolated_env
     from deepforge_ros.launching import NodeGraph
 
@@ -188,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
                for f in auth.split_paths(str(overrides["plant"]["command_public_keys"] or ""))]
     if run_key in trusted:
         (bag_dir / auth.RUN_PUBLIC_KEY_NAME).write_bytes(run_key.read_bytes())
-    presses = run_report.read_run(bag_messages(bag_dir), auth.load_public_keys(trusted) or None)
+    presses = run_report.read_run(bag_messages(bag_dir), auth.load_public_keys(trusted) or None,
+                                  bag_decoder(bag_dir))
     summary = run_report.summarize(presses)
     summary.update(run_id=run_id, bag=str(bag_dir), wall_s=time.monotonic() - clock,
                    exit_codes=codes)

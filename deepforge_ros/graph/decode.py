@@ -1,9 +1,10 @@
 """Recorded or received ROS messages -> the plain data of ``deepforge_ros.graph.data``.
 
 ROS-free: the decoders read message fields by name, so they take the classes rclpy
-deserializes to, the ones rosbags' CDR deserializer builds (``deepforge_ros.io.cdr``) and any
-object with the same attributes. ``deepforge_ros.nodes.convert`` re-exports them next to the
-encoders (which need the generated message classes).
+deserializes to, the objects decoded by a bag's recorded definitions
+(``deepforge_ros.io.bag.MessageDecoder``) and any object with the same attributes.
+``deepforge_ros.nodes.convert`` re-exports them next to the encoders (which need the
+generated message classes).
 """
 
 from __future__ import annotations
@@ -65,14 +66,19 @@ def fields_from_msg(msg: Any) -> Fields:
 
 
 def command_from_msg(msg: Any) -> Command:
-    """Decode a ``WaitTimeCommand`` message, its signature included."""
+    """Decode a ``WaitTimeCommand`` message, its signature included.
+
+    Commands recorded before commands were signed have no key id, sequence or signature: they
+    decode as unsigned.
+    """
     return Command(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
                    float(msg.wait_time_s), tuple(float(w) for w in msg.planned_wait_times_s),
                    float(msg.predicted_cost), float(msg.predicted_violations),
                    float(msg.predicted_wait_cost), float(msg.predicted_max_grain_size_um),
                    float(msg.solve_time_ms), msg.optimizer, msg.model_id, bool(msg.fallback),
-                   msg.detail, key_id=msg.key_id, sequence=int(msg.sequence),
-                   signature=bytes(msg.signature))
+                   msg.detail, key_id=getattr(msg, "key_id", ""),
+                   sequence=int(getattr(msg, "sequence", 0)),
+                   signature=bytes(getattr(msg, "signature", b"")))
 
 
 __all__ = ["NS", "command_from_msg", "contour_from_msg", "event_from_msg", "fields_from_msg",

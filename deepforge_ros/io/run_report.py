@@ -29,6 +29,7 @@ from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit, format_audit
 from deepforge_ros.graph.auth import PublicKeys
 from deepforge_ros.graph.data import Command, Event, Fields, Phase, Source
+from deepforge_ros.io.bag.decoding import MessageDecoder
 from deepforge_ros.spec import PartSpec, load_spec
 
 NS = 1_000_000_000
@@ -111,20 +112,20 @@ class PressReport:
 
 
 def read_run(messages: Iterable[tuple[str, str, bytes, int]],
-             public_keys: PublicKeys | None = None) -> dict[str, PressReport]:
+             public_keys: PublicKeys | None = None,
+             decoder: MessageDecoder | None = None) -> dict[str, PressReport]:
     """Group a run's messages (topic, type, cdr, log time ns) by press and cycle.
 
     Args:
         messages: the bag's messages in log-time order.
         public_keys: the controller's public keys (``auth.load_public_keys``): only commands
             they verify count as the controller's. None: the first command for a wait does.
+        decoder: decodes the recorded bytes; pass ``bag_decoder(bag)`` to read a bag by the
+            definitions it recorded (bags of older message versions). Default: the installed
+            definitions.
     """
-    from rclpy.serialization import deserialize_message
-
-    from deepforge_ros.io.msg_types import message_class
-
+    decode_message = decoder or MessageDecoder()
     presses: dict[str, PressReport] = {}
-    classes: dict[str, Any] = {}
     for topic_name, type_name, cdr, log_ns in messages:
         split = topics.split_name(topic_name)
         if split is None or split[1].startswith("/"):
@@ -137,8 +138,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
         if name not in (topics.PRESS_EVENTS.name, topics.WAIT_TIME_CMD.name,
                         topics.FIELDS.name, topics.GROUND_TRUTH.name):
             continue
-        cls = classes.setdefault(type_name, message_class(type_name))
-        msg = deserialize_message(cdr, cls)
+        msg = decode_message(type_name, cdr)
         if name == topics.PRESS_EVENTS.name:
             event = decode.event_from_msg(msg)
             press.audit.on_event(event)

@@ -24,6 +24,7 @@ The package, one module per concern: ``writer`` (BagWriter), ``reader`` (BagRead
 primitives) and ``errors``. Everything public is importable from ``deepforge_ros.io.bag``.
 """
 
+from deepforge_ros.io.bag.decoding import MessageDecoder, bag_decoder
 from deepforge_ros.io.bag.errors import BagError, BagWriteError
 from deepforge_ros.io.bag.format import (
     COMPRESSIONS,
@@ -71,7 +72,8 @@ __all__ = [
     "MAX_METADATA_YAML_BYTES", "MAX_RECORD_BYTES", "MAX_SUMMARY_BYTES", "MESSAGE_ENCODING",
     "METADATA_FILE", "METADATA_RECORD", "METADATA_VERSION", "PROFILE", "RESERVE_FILE",
     "ROS_DISTRO", "SCHEMA_ENCODING", "STORAGE_IDENTIFIER", "BagError", "BagMessage", "BagReader",
-    "BagSummary", "BagWriteError", "BagWriter", "TopicSummary", "VerifyReport", "bag_file_name",
+    "BagSummary", "BagWriteError", "BagWriter", "MessageDecoder", "TopicSummary",
+    "VerifyReport", "bag_decoder", "bag_file_name",
     "default_bag_directory", "dump_yaml", "new_run_id", "offered_qos_profile",
     "parse_offered_qos_profiles", "qos_spec_from_profiles", "read_summary", "type_hash",
     "type_hash_or_empty",

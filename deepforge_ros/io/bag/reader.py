@@ -226,6 +226,18 @@ class BagReader:
         return VerifyReport(totals[0], totals[1], totals[2], totals[3], totals[4],
                             tuple(problems))
 
+    def definitions(self) -> dict[str, str]:
+        """The ``ros2msg`` definition text of every recorded type, by type name.
+
+        A type recorded with several definitions (files of different builds) keeps the first.
+        """
+        out: dict[str, str] = {}
+        for file in self._files:
+            for schema in file.schemas.values():
+                if schema.encoding == "ros2msg" and schema.name and schema.name not in out:
+                    out[schema.name] = bytes(schema.data).decode("utf-8", errors="replace")
+        return out
+
     def close(self) -> None:
         """Close the bag's files."""
         for file in self._files:
