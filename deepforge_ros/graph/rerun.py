@@ -68,7 +68,7 @@ class RerunSettings:
 def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
           settings: RerunSettings | None = None,
           public_keys: PublicKeys | None = None) -> dict[str, Any]:
-    """Re-run on (namespace, contract topic name, rclpy message, log time ns) in log order.
+    """Re-run on (namespace, contract topic name, decoded message, log time ns) in log order.
 
     Args:
         messages: the recorded messages, decoded, in log-time order.
