@@ -75,6 +75,7 @@ def test_workers_start_clean_even_when_the_caller_is_a_ros_process() -> None:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
+    before = _caught(signal.SIGTERM)
     context = rclpy.context.Context()
     # As every node does: rclpy's C-level SIGINT/SIGTERM handlers in this process.
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.ALL)
@@ -88,7 +89,8 @@ def test_workers_start_clean_even_when_the_caller_is_a_ros_process() -> None:
                                    for i in range(4)])
     finally:
         stop.set()
-        rclpy.shutdown(context=context)
+        rclpy.shutdown(context=context, uninstall_handlers=True)
+    assert _caught(signal.SIGTERM) == before  # rclpy's handlers gone: the session as it was
     assert len({v["pid"] for v in views}) >= 1
     for view in views:
         assert view["pid"] != os.getpid()
