@@ -4,12 +4,13 @@ per-task overhead of both (empty tasks), from which the growth with more workers
 Writes benchmarks/results/distributed.json.
 
 The old pool path is reproduced here (and only here) as it was: a fork-context Pool whose
-initializer builds one plant per worker, ``imap_unordered`` over the same chunks, each chunk
-written as it arrives. Both paths run the same chunk function and merge, timed from the
-cluster's or pool's start to the merged file, and after the start (the throughput a long run
-sees: the cluster's start, spawned workers importing their modules, is paid once per run; its
-share of the paper's 2000-cycle dataset is recorded too). The variants alternate within each
-repetition so that drifting load from other users of the machine hits all of them alike.
+initializer builds one plant per worker (and, unlike the old one, resets SIGINT/SIGTERM),
+``imap_unordered`` over the same chunks, each chunk written as it arrives. Both paths run the
+same chunk function and merge, timed from the cluster's or pool's start to the merged file,
+and after the start (the throughput a long run sees: the cluster's start, spawned workers
+importing their modules, is paid once per run; its share of the paper's 2000-cycle dataset is
+recorded too). The variants alternate within each repetition so that drifting load from other
+users of the machine hits all of them alike.
 
 Run: `source env.sh && python -m benchmarks.bench_distributed [--cycles 40] [--repeats 2]`.
 """
@@ -21,6 +22,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import statistics
 import tempfile
 import time
@@ -70,8 +72,16 @@ def _pool_generate(output: Path, n_cycles: int, workers: int,
 _pool_settings: Any = None
 
 
+def _default_signals() -> None:
+    """A forked worker ends on SIGINT/SIGTERM whatever handlers its parent had (the pool's
+    hang: a worker that inherited rclpy's handler ignored Pool.terminate())."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _pool_init(settings: PlantSettings, material: Any) -> None:
     global _pool_settings  # the old initializer: one plant per worker, built at its start
+    _default_signals()
     _pool_settings = (settings, material)
     ds._chunk_plant(settings, material)
 
@@ -106,7 +116,7 @@ def per_task_overhead(workers: int, n_tasks: int) -> dict[str, float]:
         clock = time.perf_counter()
         client.submit(_noop, 0, key="round-trip", pure=False).result()
         round_trip_s = time.perf_counter() - clock
-    with mp.get_context("fork").Pool(workers) as pool:
+    with mp.get_context("fork").Pool(workers, initializer=_default_signals) as pool:
         list(pool.imap_unordered(_noop, range(workers * 4)))
         clock = time.perf_counter()
         list(pool.imap_unordered(_noop, range(n_tasks)))
