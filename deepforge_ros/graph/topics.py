@@ -63,8 +63,11 @@ WAIT_TIME_CMD = Topic("press/wait_time_cmd", "deepforge_msgs/msg/WaitTimeCommand
                       "the MPC's wait-time command wt_k with its plan")
 GROUND_TRUTH = Topic("plant/ground_truth/fields", "deepforge_msgs/msg/MicrostructureField",
                      RESULTS, "the FE plant's true fields y_k (simulation only)")
-GRAIN_SIZE_IMAGE = Topic("deepforge/grain_size_image", "sensor_msgs/msg/Image",
-                         QosSpec("best_effort", "volatile", 1),
+# One picture per wait, kept like the other per-stroke results (reliable, transient local), one
+# cycle deep: best effort with depth 1 lost a picture whenever the recorder matched the soft
+# sensor a moment late or fell behind on a loaded host. Best-effort viewers still match it.
+GRAIN_IMAGE_QOS = QosSpec("reliable", "transient_local", 3)
+GRAIN_SIZE_IMAGE = Topic("deepforge/grain_size_image", "sensor_msgs/msg/Image", GRAIN_IMAGE_QOS,
                          "predicted grain size as an rgb8 colour map (for Foxglove)")
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE,
                     "inference and solve times, model id, fallbacks, stale inputs")
