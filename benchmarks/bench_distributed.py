@@ -220,7 +220,7 @@ def main() -> None:
     record = {
         "machine": machine,
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),
-        "note": "2-core machine shared with other engineers: the load average is recorded "
+        "note": "2-core machine, possibly shared with other jobs: the load average is recorded "
                 "per run; 2 workers cannot show more than 2 cores' worth",
         "cycles_per_run": args.cycles, "chunk_size": ds.CHUNK_SIZE, "refine": settings.refine,
         "repeats": args.repeats, "runs": summary,

@@ -4,7 +4,7 @@ the latest IR frame already sent) to the wait-time command, through the soft sen
 
 The press side is this benchmark process: it feeds recorded IR frames and press events of a
 lockstep run (recorded first with the real plant, then replayed here with fresh workpiece ids
-per repetition) so the simulator's own CPU use does not compete with the nodes, as a real
+per repetition, each message stamped when it is sent) so the simulator's own CPU use does not compete with the nodes, as a real
 press cell would not. Each stroke start waits for its command before the next message.
 Writes benchmarks/results/graph.json.
 
@@ -102,12 +102,18 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
     try:
         for r in range(repeats):
             for message in recorded:
+                # Stamped now, as a press on the wall clock stamps them: the nodes run on wall
+                # time here, and the recorded (lockstep sim time) stamps run far ahead of it,
+                # which the soft sensor rightly refuses as frames from the future.
                 if message.type == "sensor_msgs/msg/Image":
-                    image_pub.publish(message.data)  # raw CDR as recorded
+                    image = deserialize_message(message.data, Image)
+                    image.header.stamp = node.get_clock().now().to_msg()
+                    image_pub.publish(image)
                     time.sleep(0.005)
                     continue
                 event = deserialize_message(message.data, PressEvent)
                 event.workpiece_id = f"{event.workpiece_id}-r{r}"
+                event.header.stamp = node.get_clock().now().to_msg()
                 sent = time.perf_counter()
                 event_pub.publish(event)
                 if event.phase != PressEvent.PHASE_STROKE_START:
