@@ -4,8 +4,9 @@ the latest IR frame already sent) to the wait-time command, through the soft sen
 
 The press side is this benchmark process: it feeds recorded IR frames and press events of a
 lockstep run (recorded first with the real plant, then replayed here with fresh workpiece ids
-per repetition, each message stamped when it is sent) so the simulator's own CPU use does not compete with the nodes, as a real
-press cell would not. Each stroke start waits for its command before the next message.
+per repetition, restamped onto the wall clock) so the simulator's own CPU use does not compete
+with the nodes, as a real press cell would not. Each stroke start waits for its command before
+the next message.
 Writes benchmarks/results/graph.json.
 
 Run: `source env.sh && python -m benchmarks.bench_graph [--cycles 10] [--repeats 3]`.
@@ -99,21 +100,30 @@ def feed(bag: Path, repeats: int) -> dict[str, Any]:
     solve_ms: dict[int, list[float]] = {1: [], 2: [], 3: []}
     contour_ms: dict[int, list[float]] = {1: [], 2: [], 3: []}
     samples: list[dict[str, Any]] = []
+    sent_stamps: dict[tuple[int, int, int], Any] = {}
+
+    def restamp(recorded_stamp: Any) -> Any:
+        key = (r, int(recorded_stamp.sec), int(recorded_stamp.nanosec))
+        if key not in sent_stamps:
+            sent_stamps[key] = node.get_clock().now().to_msg()
+        return sent_stamps[key]
+
     try:
         for r in range(repeats):
             for message in recorded:
-                # Stamped now, as a press on the wall clock stamps them: the nodes run on wall
-                # time here, and the recorded (lockstep sim time) stamps run far ahead of it,
-                # which the soft sensor rightly refuses as frames from the future.
+                # Restamped onto the wall clock the nodes run on here (the recorded lockstep
+                # sim time runs far ahead of it, which the soft sensor rightly refuses as
+                # frames from the future): a recorded stamp maps to the wall time it is first
+                # sent at, so a frame and its stroke start still share their stamp.
                 if message.type == "sensor_msgs/msg/Image":
                     image = deserialize_message(message.data, Image)
-                    image.header.stamp = node.get_clock().now().to_msg()
+                    image.header.stamp = restamp(image.header.stamp)
                     image_pub.publish(image)
                     time.sleep(0.005)
                     continue
                 event = deserialize_message(message.data, PressEvent)
                 event.workpiece_id = f"{event.workpiece_id}-r{r}"
-                event.header.stamp = node.get_clock().now().to_msg()
+                event.header.stamp = restamp(event.header.stamp)
                 sent = time.perf_counter()
                 event_pub.publish(event)
                 if event.phase != PressEvent.PHASE_STROKE_START:
