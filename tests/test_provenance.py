@@ -40,3 +40,22 @@ def test_model_and_dataset_are_recorded_as_given() -> None:
     assert record["command"] == "x"
     plain = provenance()
     assert plain["model_id"] is None and plain["dataset_sha256"] is None
+
+
+def test_every_recorded_result_names_its_code_model_and_data() -> None:
+    """Each results file holds a provenance block (``machine`` in benchmarks, ``provenance`` or
+    ``machine`` in docs/results) with the commit, the dirty flag, the model id and the dataset
+    hash keys; a value may be None only where it was not recorded or does not apply."""
+    import json
+
+    root = Path(__file__).resolve().parents[1]
+    files = sorted((root / "benchmarks" / "results").glob("*.json")) + sorted(
+        (root / "docs" / "results").glob("*.json"))
+    assert len(files) >= 10
+    for path in files:
+        record = json.loads(path.read_text())
+        block = record.get("provenance") or record.get("machine")
+        assert isinstance(block, dict), f"{path.name}: no provenance block"
+        missing = {"commit", "dirty", "model_id", "dataset_sha256"} - set(block)
+        assert not missing, f"{path.name}: provenance lacks {sorted(missing)}"
+        assert len(str(block["commit"])) >= 7, f"{path.name}: commit {block['commit']!r}"
