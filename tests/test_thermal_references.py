@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pytest
 from scipy.optimize import brentq
-from scipy.special import erf, erfc, j0, j1, jn_zeros
+from scipy.special import erf, erfc
 
 from sim_plant.material import KELVIN_OFFSET, STEFAN_BOLTZMANN_W_PER_M2_K4, ThermalProperties
 from sim_plant.mesh import Mesh, build_mesh
@@ -31,6 +31,7 @@ from sim_plant.thermal import (
     exterior_edges,
     forging_contact,
 )
+from tests.analytic import bessel_cylinder
 
 CONSTANT = ThermalProperties(rho_slope=0.0, cp_slope=0.0)  # rho cp = 7960 * 560
 K = CONSTANT.conductivity_w_m_k
@@ -62,18 +63,6 @@ def graded_mesh(radius_m: float, height_m: float, refine: int, power: float) -> 
 # --------------------------------------------------------------------------- end and corner
 
 
-def cylinder_series(r_over_r: np.ndarray, fourier: float, biot: float) -> np.ndarray:
-    """theta / theta_0 of an infinite cylinder cooled by h (Carslaw and Jaeger 7.7)."""
-    zeros0 = jn_zeros(0, 60)
-    zeros1 = np.concatenate([[1e-12], jn_zeros(1, 59)])
-    theta = np.zeros_like(r_over_r, dtype=np.float64)
-    for lo, hi in zip(zeros1, zeros0, strict=True):
-        lam = brentq(lambda x: x * j1(x) - biot * j0(x), lo, hi)
-        coeff = 2.0 * j1(lam) / (lam * (j0(lam) ** 2 + j1(lam) ** 2))
-        theta += coeff * np.exp(-(lam**2) * fourier) * j0(lam * r_over_r)
-    return theta
-
-
 def wall_series(x_over_l: np.ndarray, fourier: float, biot: float) -> np.ndarray:
     """theta / theta_0 of a plane wall of half-thickness L cooled by h on both faces (x from
     the mid-plane; Carslaw and Jaeger 3.11)."""
@@ -101,7 +90,7 @@ def product_solution_errors(refine: int) -> list[tuple[float, np.ndarray, int, i
         temp = solver.simulate_interval(temp, time_s - elapsed, bc, dt_initial_s=1e-3,
                                         growth=1.2, dt_max_s=1.0).temperature_c
         elapsed = time_s
-        theta = cylinder_series(r / radius, ALPHA * time_s / radius**2, h * radius / K)
+        theta = bessel_cylinder(r / radius, ALPHA * time_s / radius**2, h * radius / K)
         theta *= wall_series((z - height / 2) / (height / 2),
                              ALPHA * time_s / (height / 2) ** 2, h * (height / 2) / K)
         exact = sink + (t0 - sink) * theta
