@@ -89,8 +89,10 @@ def test_workers_start_clean_even_when_the_caller_is_a_ros_process() -> None:
                                    for i in range(4)])
     finally:
         stop.set()
-        rclpy.shutdown(context=context, uninstall_handlers=True)
-    assert _caught(signal.SIGTERM) == before  # rclpy's handlers gone: the session as it was
+        # Leave the session as it was: uninstall the handlers only if this test installed them
+        # (an earlier in-process ROS test may have, and its later peers expect them).
+        rclpy.shutdown(context=context, uninstall_handlers=not before)
+    assert _caught(signal.SIGTERM) == before
     assert len({v["pid"] for v in views}) >= 1
     for view in views:
         assert view["pid"] != os.getpid()
