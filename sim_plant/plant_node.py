@@ -55,6 +55,7 @@ from deepforge_ros.nodes.common import (
     DeepForgeNode,
     Param,
     one_of,
+    publisher_names,
     qos_profile,
     run_node,
     usage,
@@ -317,10 +318,9 @@ class PlantNode(DeepForgeNode):
         controller's name.
         """
         problems = []
-        publishers = self.get_publishers_info_by_topic(self.command_topic)
-        if len(publishers) > 1:
-            names = sorted(f"{p.node_namespace.rstrip('/')}/{p.node_name}" for p in publishers)
-            problems.append(f"{len(publishers)} publishers on {self.command_topic}: "
+        names = publisher_names(self, self.command_topic)
+        if len(names) > 1:
+            problems.append(f"{len(names)} publishers on {self.command_topic}: "
                             f"{', '.join(names)}")
         ns = self.get_namespace()
         controllers = sum(1 for name, space in self.get_node_names_and_namespaces()

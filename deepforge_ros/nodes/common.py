@@ -270,6 +270,15 @@ class DeepForgeNode(Node):
         print(f"published {json.dumps(dict(sorted(self.published.items())))}", flush=True)
 
 
+def publisher_names(node: Node, topic: str) -> list[str]:
+    """The nodes publishing on ``topic`` (resolved name), fully qualified and sorted.
+
+    What a node's graph check reports when a topic that must have one publisher has more.
+    """
+    return sorted(f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+                  for info in node.get_publishers_info_by_topic(topic))
+
+
 def usage(executable: str, node_name: str, params: Sequence[Param], summary: str) -> str:
     """``--help`` of a node executable: how to run it and its parameters with their defaults."""
     defaults = node_defaults(node_name)

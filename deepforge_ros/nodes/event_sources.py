@@ -15,7 +15,7 @@ from typing import Any
 
 from deepforge_ros.graph import topics
 from deepforge_ros.graph.cycle import CycleTracker
-from deepforge_ros.nodes.common import ERROR, WARN
+from deepforge_ros.nodes.common import ERROR, WARN, publisher_names
 
 HOLD_S = 60.0  # a stream anomaly stays on /diagnostics this long (wall time)
 
@@ -34,8 +34,7 @@ class EventSourceMonitor:
 
     def publishers(self) -> list[str]:
         """The nodes publishing on the events topic (fully qualified names)."""
-        infos = self.node.get_publishers_info_by_topic(self.topic)
-        return sorted(f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos)
+        return publisher_names(self.node, self.topic)
 
     def values(self) -> dict[str, Any]:
         """/diagnostics key-values: publisher count, the tracker's anomaly counts, idle cycles."""
