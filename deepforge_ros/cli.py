@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("simulate", "run one cycle on the FE plant and judge it against the spec"),
     "dataset": ("dataset", "generate (or resume) a training set of plant cycles"),
     "import": ("import_fe", "a training set from FE results (VTU time series of each cycle)"),
+    "export-onnx": ("export_onnx", "a checkpoint's network as ONNX next to it (onnxruntime)"),
     "export-vtu": ("export_vtu", "plant cycles as VTU time series (the layout `import` reads)"),
     "train": ("train", "train the DeepForge soft sensor on a dataset"),
     "evaluate": ("evaluate", "accuracy of a soft-sensor checkpoint on a dataset split"),

@@ -1,7 +1,11 @@
 """Training data for the soft sensor: many plant cycles over the Table 1 parameter space.
 
 Strategies are a Latin-hypercube design (scipy.stats.qmc, seeded), so a dataset is fully
-determined by (seed, number of cycles, material, plant settings, code). Cycles run in chunks of
+determined by (seed, number of cycles, material, plant settings, plant variation, code). The
+plant variation (``sim_plant.variation``) is the nominal plant, one fixed press (a variant test
+set), or ``"training"``: every cycle on its own press, the uncertain plant parameters drawn
+from their training ranges in the same Latin hypercube as the strategy; each cycle records
+what it drew in ``plant_parameters``. Cycles run in chunks of
 ``CHUNK_SIZE``, one Dask task each (``deepforge_ros.parallel``: a local cluster of worker
 processes, or a running one); a chunk is a pure function of its cycles' strategies (taken from
 the whole run's design by index), so the data are bit-identical whatever the number of workers
@@ -18,10 +22,10 @@ import math
 import os
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -30,16 +34,21 @@ from scipy.stats import qmc
 from deepforge_ros import dataset as contract
 from deepforge_ros import layout
 from deepforge_ros.dataset import Dataset, load
+from sim_plant.dies import DieState
 from sim_plant.material import DEFAULT_MATERIAL, Material
 from sim_plant.mechanics import MechanicsConvergenceError
 from sim_plant.process import Plant, PlantSettings, Strategy
+from sim_plant.variation import TRAINING_RANGES, PlantVariation, sample_variations
 
 FloatArray = npt.NDArray[np.float64]
 FORMAT_VERSION = contract.FORMAT_VERSION  # the file format: deepforge_ros.dataset
 CHUNK_SIZE = 10
 # Per-cycle arrays of a chunk file (merged in cycle order into the dataset).
 ARRAYS = ("cycle_index", "contours_c", "observed_contours_c", "states", "below_ar3",
-          "die_force_kn", "seconds")
+          "die_force_kn", "die_thermocouple_c", "plant_parameters", "seconds")
+Variation = PlantVariation | Literal["training"] | None
+"""None: the nominal plant; a ``PlantVariation``: that press for every cycle; "training": a
+press per cycle drawn over ``variation.TRAINING_RANGES``."""
 # Order of the Latin-hypercube dimensions, with their ranges.
 DIMENSIONS: tuple[layout.ParameterRange, ...] = (
     layout.OVEN_TEMPERATURE_C,
@@ -49,11 +58,34 @@ DIMENSIONS: tuple[layout.ParameterRange, ...] = (
 )
 
 
-def sample_strategies(n_cycles: int, seed: int) -> list[Strategy]:
-    """A Latin-hypercube design of n strategies over Table 1 (deterministic per seed and n)."""
+def _design(n_cycles: int, seed: int, extra: int = 0) -> FloatArray:
     if n_cycles < 1:
         raise ValueError(f"n_cycles must be >= 1, got {n_cycles}")
-    unit = qmc.LatinHypercube(d=len(DIMENSIONS), seed=np.random.default_rng(seed)).random(n_cycles)
+    return qmc.LatinHypercube(d=len(DIMENSIONS) + extra,
+                              seed=np.random.default_rng(seed)).random(n_cycles)
+
+
+def sample_strategies(n_cycles: int, seed: int) -> list[Strategy]:
+    """A Latin-hypercube design of n strategies over Table 1 (deterministic per seed and n)."""
+    return _strategies(_design(n_cycles, seed))
+
+
+def sample_design(n_cycles: int, seed: int, variation: Variation = None
+                  ) -> tuple[list[Strategy], list[PlantVariation] | None]:
+    """The strategies of a dataset and, for ``"training"``, each cycle's press.
+
+    The nominal and fixed-press designs are ``sample_strategies``'; the training design is one
+    Latin hypercube over the strategy and the uncertain plant parameters together, so the
+    presses are spread evenly across every strategy dimension too.
+    """
+    if variation != "training":
+        return sample_strategies(n_cycles, seed), None
+    unit = _design(n_cycles, seed, extra=len(TRAINING_RANGES))
+    return (_strategies(unit[:, :len(DIMENSIONS)]),
+            sample_variations(unit[:, len(DIMENSIONS):]))
+
+
+def _strategies(unit: FloatArray) -> list[Strategy]:
     low = np.array([d.low for d in DIMENSIONS])
     high = np.array([d.high for d in DIMENSIONS])
     x = low + unit * (high - low)
@@ -78,9 +110,17 @@ class DatasetSpec:
     seed: int
     material: Material
     settings: PlantSettings
+    variation: Variation = None
 
     def metadata(self) -> dict[str, Any]:
-        """JSON-ready: format version, design, material, plant settings, code version."""
+        """JSON-ready: format version, design, material, plant settings, variation, code."""
+        extra: dict[str, Any] = {}
+        if self.variation == "training":
+            extra["plant_variation"] = {
+                "kind": "training", "sampler": "the same Latin hypercube as the strategy",
+                "ranges": [asdict(p) for p in TRAINING_RANGES]}
+        elif isinstance(self.variation, PlantVariation):
+            extra["plant_variation"] = {"kind": "fixed", "press": asdict(self.variation)}
         return {
             "format_version": FORMAT_VERSION,
             "n_cycles": self.n_cycles,
@@ -92,6 +132,7 @@ class DatasetSpec:
             "plant_settings": asdict(self.settings),
             "code_version": code_version(),
             "channels": list(layout.CHANNELS),
+            **extra,
         }
 
     def fingerprint(self) -> str:
@@ -112,31 +153,61 @@ def _chunk_plant(settings: PlantSettings, material: Material) -> Plant:
                          lambda: Plant(settings, material))
 
 
+def press_plant(press: PlantVariation, settings: PlantSettings, material: Material
+                ) -> tuple[Plant, DieState | None]:
+    """The plant of one press and its dies at oven exit.
+
+    The dies blend the nominal plant's steady production (``settings`` and ``material``,
+    cached per worker) with their preheat by the press's die-state weight.
+    """
+    diameter, height = press.geometry()
+    plant = Plant(replace(settings, diameter_mm=diameter, height_mm=height),
+                  press.material(material))
+    if plant.dies is None:
+        return plant, None
+    production = _chunk_plant(settings, material).production_dies()
+    return plant, press.dies(production, material.die.preheat_c)
+
+
 def run_chunk(items: list[tuple[int, Strategy]], settings: PlantSettings,
-              material: Material) -> dict[str, Any]:
+              material: Material,
+              presses: list[PlantVariation | None] | None = None) -> dict[str, Any]:
     """Simulate one chunk of cycles (a Dask task).
 
-    Deterministic: a function of its arguments only.
+    Deterministic: a function of its arguments only. ``presses`` gives each cycle's press
+    (None or absent: the nominal plant); the camera-side contours are what a camera set to the
+    press's assumed emissivity reads.
 
     Returns:
         The rows of its chunk file, and the cycles that failed with why.
     """
-    plant = _chunk_plant(settings, material)
     rows: dict[str, list[Any]] = {k: [] for k in ARRAYS}
     failed = []
-    for index, strategy in items:
+    for j, (index, strategy) in enumerate(items):
+        press = presses[j] if presses is not None else None
         clock = time.perf_counter()
         try:
-            result = plant.simulate(strategy)
+            if press is None:
+                result = _chunk_plant(settings, material).simulate(strategy)
+                observed = result.observed_contours_c
+            else:
+                plant, dies = press_plant(press, settings, material)
+                result = plant.simulate(strategy, dies=dies)
+                observed = press.camera_reading_c(result.observed_contours_c)
         except (MechanicsConvergenceError, ValueError, FloatingPointError) as error:
             failed.append({"cycle_index": index, "error": f"{type(error).__name__}: {error}"})
             continue
         rows["cycle_index"].append(index)
         rows["contours_c"].append(result.contours_c.astype(np.float32))
-        rows["observed_contours_c"].append(result.observed_contours_c.astype(np.float32))
+        rows["observed_contours_c"].append(np.asarray(observed, dtype=np.float32))
         rows["states"].append(result.states.astype(np.float32))
         rows["below_ar3"].append(result.below_ar3)
         rows["die_force_kn"].append(result.die_force_kn.astype(np.float32))
+        if len(result.die_thermocouple_c):  # conducting dies
+            rows["die_thermocouple_c"].append(
+                np.asarray(result.die_thermocouple_c, dtype=np.float32))
+        if press is not None:
+            rows["plant_parameters"].append(press.vector())
         rows["seconds"].append(time.perf_counter() - clock)
     return {"rows": rows, "failed": failed}
 
@@ -167,6 +238,7 @@ def generate(
     workers: int = 2,
     material: Material = DEFAULT_MATERIAL,
     settings: PlantSettings | None = None,
+    variation: Variation = None,
     progress: bool = True,
     keep_parts: bool = False,
     scheduler: str | None = None,
@@ -182,6 +254,8 @@ def generate(
         workers: worker processes of the local Dask cluster.
         material: the plant's material.
         settings: the plant's geometry and numerics (default ``PlantSettings()``).
+        variation: the press(es): None the nominal plant, a ``PlantVariation`` one fixed
+            press, ``"training"`` a press per cycle over the training ranges.
         progress: a progress bar (cycles).
         keep_parts: keep the chunk files after the merge.
         scheduler: a running Dask scheduler (``tcp://HOST:8786``) instead of a local cluster.
@@ -197,7 +271,7 @@ def generate(
     from deepforge_ros.parallel import Task, cluster, run_tasks
 
     output = Path(output)
-    spec = DatasetSpec(n_cycles, seed, material, settings or PlantSettings())
+    spec = DatasetSpec(n_cycles, seed, material, settings or PlantSettings(), variation)
     parts = output.with_name(output.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
     manifest_path = parts / "manifest.json"
@@ -214,9 +288,17 @@ def generate(
     else:
         manifest_path.write_text(json.dumps({"fingerprint": fingerprint, "chunk_size": chunk_size,
                                              **spec.metadata()}, indent=1, default=str))
-    strategies = sample_strategies(n_cycles, seed)
+    strategies, drawn = sample_design(n_cycles, seed, variation)
+
+    def presses(items: list[tuple[int, Strategy]]) -> list[PlantVariation | None] | None:
+        if drawn is not None:
+            return [drawn[i] for i, _ in items]
+        if isinstance(variation, PlantVariation):
+            return [variation] * len(items)
+        return None
+
     todo = [Task(f"dataset-{fingerprint}-chunk-{chunk:05d}", run_chunk,
-                 (items, spec.settings, spec.material), weight=len(items))
+                 (items, spec.settings, spec.material, presses(items)), weight=len(items))
             for chunk, items in _chunks(strategies, chunk_size)
             if not chunk_path(parts, chunk).exists()]
     done_cycles = n_cycles - sum(t.weight for t in todo)
@@ -255,8 +337,12 @@ def _merge(output: Path, parts: Path, strategies: list[Strategy],
             if len(data["cycle_index"]) == 0:
                 continue
             for key in ARRAYS:
-                arrays.setdefault(key, []).append(data[key])
-    merged = {k: np.concatenate(v) for k, v in arrays.items()}
+                if key in data.files and len(data[key]) == len(data["cycle_index"]):
+                    arrays.setdefault(key, []).append(data[key])
+    n = sum(len(c) for c in arrays["cycle_index"])
+    # An extra the plant did not produce (isothermal dies, the nominal plant) is left out.
+    merged = {k: np.concatenate(v) for k, v in arrays.items()
+              if sum(len(c) for c in v) == n}
     index = merged["cycle_index"]
     chosen = [strategies[i] for i in index]
     meta = spec.metadata()

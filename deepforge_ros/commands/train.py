@@ -34,6 +34,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel-weight", action="append", default=[], metavar="NAME=W",
                         help="weight of one output channel in the MAE loss (default 1 each; "
                              "repeatable), e.g. recrystallized_fraction=2")
+    parser.add_argument("--uncertainty", action="store_true",
+                        help="add the contour head and the scale head: the next contour for "
+                             "the mismatch alarm, Laplace scales that a split-conformal "
+                             "calibration on the validation split turns into bounds")
+    parser.add_argument("--scale-rank", type=int, default=32,
+                        help="width of the scale head's low-rank layer (default 32)")
+    parser.add_argument("--no-onnx", action="store_true",
+                        help="do not write the ONNX sidecar <output minus .pt>.onnx (the "
+                             "soft sensor then runs on its numpy copy)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default 1; 2 helps only on an otherwise idle "
                              "2-core machine)")
@@ -62,9 +71,12 @@ def parse_channel_weights(pairs: list[str]) -> tuple[float, ...]:
 
 def run(args: argparse.Namespace) -> int:
     """Train the soft sensor and print its metrics; exit 2 on a bad dataset or option."""
+    from deepforge_ros.model.network import NetworkConfig
     from deepforge_ros.model.train import TrainSettings, history_paths, train
 
     try:
+        config = (NetworkConfig(contour_head=True, scale_rank=args.scale_rank)
+                  if args.uncertainty else NetworkConfig())
         settings = TrainSettings(
             loss_weights=parse_channel_weights(args.channel_weight),
             split_seed=args.split_seed, contour_key=args.contour_key,
@@ -73,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         result = train(args.dataset, args.output, epochs=args.epochs,
                        batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                        patience=args.patience, resume=args.resume, settings=settings,
-                       progress=not args.no_progress)
+                       config=config, progress=not args.no_progress, onnx=not args.no_onnx)
     except (ValueError, FileNotFoundError) as error:
         print(f"deepforge train: {error}")
         return 2

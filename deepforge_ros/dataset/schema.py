@@ -34,6 +34,21 @@ FORMAT_VERSION = 3
 READABLE_VERSIONS = (1, 2, 3)
 
 N = "n_cycles"
+PLANT_PARAMETERS: tuple[str, ...] = (
+    "die_state_weight",  # - : dies at oven exit, 0 soaked at preheat .. 1 steady production
+    "h_contact_resting_w_m2_k",
+    "h_contact_forging_w_m2_k",
+    "friction_factor",  # - : shear friction factor m
+    "srx_rate_factor",  # - : multiplies the static-recrystallization rate
+    "grain_growth_factor",  # - : multiplies the grain-growth rate constant
+    "initial_grain_size_um",
+    "surface_emissivity",  # - : the part's true emissivity
+    "camera_emissivity",  # - : the emissivity the camera is set to
+    "billet_diameter_mm",
+    "billet_height_mm",
+)
+"""Columns of ``plant_parameters``: what a producer drew for each cycle's press (the plant's
+``sim_plant.variation``; the names carry their units)."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +81,11 @@ ARRAYS: tuple[ArraySpec, ...] = (
     ArraySpec("below_ar3", "bool", (N, _S, layout.N_ROWS, layout.N_COLS), "-", False,
               "nodes colder than Ar3 by the end of wait k (the plant's flag)"),
     ArraySpec("die_force_kn", "float32", (N, _S), "kN", False, "peak die force per stroke"),
+    ArraySpec("die_thermocouple_c", "float32", (N, _S + 1), "C", False,
+              "the lower-die thermocouple at s0..s3"),
+    ArraySpec("plant_parameters", "float64", (N, len(PLANT_PARAMETERS)),
+              "see PLANT_PARAMETERS", False,
+              "the press each cycle ran on, columns in PLANT_PARAMETERS order"),
 )
 ARRAY_NAMES = tuple(a.name for a in ARRAYS)
 _BY_NAME = {a.name: a for a in ARRAYS}
@@ -182,8 +202,9 @@ class Dataset:
     """A loaded dataset (arrays in memory, in the contract's dtypes).
 
     ``sha256`` is the file's sha256 (the identity training records), ``content_sha256`` the
-    checksum of the arrays (``content_checksum``). ``below_ar3`` and ``die_force_kn`` are the
-    plant's extras, None when the producer had none (e.g. an FE import).
+    checksum of the arrays (``content_checksum``). ``below_ar3``, ``die_force_kn``,
+    ``die_thermocouple_c`` and ``plant_parameters`` are the plant's extras, None when the
+    producer had none (e.g. an FE import).
     """
 
     oven_temperature_c: npt.NDArray[np.float64]
@@ -198,6 +219,8 @@ class Dataset:
     metadata: dict[str, Any]
     sha256: str
     die_force_kn: npt.NDArray[np.float32] | None = None
+    die_thermocouple_c: npt.NDArray[np.float32] | None = None
+    plant_parameters: npt.NDArray[np.float64] | None = None
     content_sha256: str = ""
 
     def __len__(self) -> int:

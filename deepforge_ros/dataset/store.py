@@ -126,6 +126,8 @@ def load(path: Path | str, verify: bool = True) -> Dataset:
         metadata=meta,
         sha256=hashlib.sha256(raw).hexdigest(),
         die_force_kn=data_c.get("die_force_kn"),
+        die_thermocouple_c=data_c.get("die_thermocouple_c"),
+        plant_parameters=data_c.get("plant_parameters"),
         content_sha256=checksum,
     )
 

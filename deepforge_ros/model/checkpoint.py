@@ -23,6 +23,7 @@ import torch
 
 from deepforge_ros.model.data import Normalization
 from deepforge_ros.model.network import DeepForgeNet, NetworkConfig
+from deepforge_ros.model.uncertainty import Calibration
 
 FORMAT = "deepforge-soft-sensor"
 FORMAT_VERSION = 1
@@ -44,10 +45,15 @@ def _hash_tensor(digest: Any, name: str, tensor: torch.Tensor) -> None:
 
 
 def compute_model_id(state_dict: dict[str, torch.Tensor], normalization: Normalization,
-                     config: NetworkConfig) -> str:
-    """16 hex digits of a SHA-256 over weights + normalization + architecture (sorted names)."""
+                     config: NetworkConfig, calibration: Calibration | None = None) -> str:
+    """16 hex digits of a SHA-256 over weights + normalization + architecture (sorted names).
+
+    The conformal calibration, when there is one, is hashed too: it decides the bounds.
+    """
     digest = hashlib.sha256()
     digest.update(json.dumps(config.to_dict(), sort_keys=True).encode())
+    if calibration is not None:
+        digest.update(json.dumps(calibration.to_dict(), sort_keys=True).encode())
     norm = normalization.to_dict()
     digest.update(str(norm.pop("contour_mode")).encode())
     for name in sorted(norm):
@@ -69,6 +75,7 @@ class Checkpoint:
     model_id: str = ""
     path: Path | None = None
     created_utc: str = ""
+    calibration: Calibration | None = None  # conformal bounds and alarm (``uncertainty``)
 
     @property
     def config(self) -> NetworkConfig:
@@ -84,11 +91,12 @@ def _plain(value: Any) -> Any:
 def save_checkpoint(path: Path | str, network: DeepForgeNet, normalization: Normalization,
                     dataset: dict[str, Any] | None = None,
                     training: dict[str, Any] | None = None,
-                    metrics: dict[str, Any] | None = None) -> str:
+                    metrics: dict[str, Any] | None = None,
+                    calibration: Calibration | None = None) -> str:
     """Write the checkpoint atomically (temp file + rename); return its model_id."""
     path = Path(path)
     state = {k: v.detach().to("cpu").clone() for k, v in network.state_dict().items()}
-    model_id = compute_model_id(state, normalization, network.config)
+    model_id = compute_model_id(state, normalization, network.config, calibration)
     blob = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -102,6 +110,8 @@ def save_checkpoint(path: Path | str, network: DeepForgeNet, normalization: Norm
         "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "torch_version": str(torch.__version__),
     }
+    if calibration is not None:
+        blob["calibration"] = _plain(calibration.to_dict())
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(blob, tmp)
@@ -148,6 +158,8 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
         normalization = Normalization.from_dict(dict(blob["normalization"]))
         state = blob["state_dict"]
         stored_id = str(blob["model_id"])
+        calibration = (Calibration.from_dict(dict(blob["calibration"]))
+                       if "calibration" in blob else None)
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(path, f"incomplete or invalid entry ({error!r})") from error
     network = DeepForgeNet(config)
@@ -159,7 +171,7 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     if problems:
         raise CheckpointError(path, "weights do not match the architecture: "
                               + "; ".join(problems[:5]))
-    actual_id = compute_model_id(state, normalization, config)
+    actual_id = compute_model_id(state, normalization, config, calibration)
     if actual_id != stored_id:
         raise CheckpointError(path, f"model_id mismatch: stored {stored_id}, content hashes to "
                               f"{actual_id} (modified after saving?)")
@@ -169,4 +181,4 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
                       dataset=dict(blob.get("dataset", {})),
                       training=dict(blob.get("training", {})),
                       metrics=dict(blob.get("metrics", {})), model_id=stored_id, path=path,
-                      created_utc=str(blob.get("created_utc", "")))
+                      created_utc=str(blob.get("created_utc", "")), calibration=calibration)

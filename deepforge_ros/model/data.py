@@ -81,6 +81,7 @@ class Samples:
     targets: FloatArray  # (S, 6, 21, 11)
     cycle: npt.NDArray[np.int64]  # (S,)
     k: npt.NDArray[np.int64]  # (S,)
+    next_contour_c: FloatArray  # (S, 32): s_k, the contour the camera sees after wait k
 
     def __len__(self) -> int:
         return len(self.cycle)
@@ -89,7 +90,7 @@ class Samples:
         """The samples a boolean mask or an index array selects."""
         return Samples(self.contours_c[mask], self.contour_present[mask], self.rows[mask],
                        self.row_present[mask], self.targets[mask], self.cycle[mask],
-                       self.k[mask])
+                       self.k[mask], self.next_contour_c[mask])
 
 
 def window(k: int) -> npt.NDArray[np.intp]:
@@ -110,7 +111,8 @@ def make_samples(contours_c: FloatArray, rows: FloatArray, states: FloatArray,
         cycle_index: (N,) the dataset's cycle ids.
     """
     n = len(cycle_index)
-    parts: dict[str, list[Any]] = {k: [] for k in ("c", "cp", "r", "rp", "y", "cyc", "k")}
+    parts: dict[str, list[Any]] = {k: [] for k in ("c", "cp", "r", "rp", "y", "cyc", "k",
+                                                   "nc")}
     for k in range(1, layout.N_STROKES + 1):
         index = window(k)
         present = index >= 0
@@ -122,6 +124,7 @@ def make_samples(contours_c: FloatArray, rows: FloatArray, states: FloatArray,
         parts["y"].append(states[:, k - 1])
         parts["cyc"].append(np.asarray(cycle_index, dtype=np.int64))
         parts["k"].append(np.full(n, k, dtype=np.int64))
+        parts["nc"].append(contours_c[:, k])
     order = np.argsort(np.concatenate(parts["cyc"]) * 8 + np.concatenate(parts["k"]),
                        kind="stable")
     return Samples(
@@ -132,6 +135,7 @@ def make_samples(contours_c: FloatArray, rows: FloatArray, states: FloatArray,
         targets=np.concatenate(parts["y"]).astype(np.float32)[order],
         cycle=np.concatenate(parts["cyc"])[order],
         k=np.concatenate(parts["k"])[order],
+        next_contour_c=np.concatenate(parts["nc"]).astype(np.float32)[order],
     )
 
 
@@ -233,6 +237,14 @@ class Normalization:
         norm = (contours_c - self._tensor("contour:lo")) / self._tensor("contour:scale")
         return torch.where(present[:, :, None], norm, torch.zeros((), dtype=norm.dtype))
 
+    def contour_values(self, contour_c: torch.Tensor) -> torch.Tensor:
+        """(B, 32) C -> normalized, every point present (the contour head's target)."""
+        return (contour_c - self._tensor("contour:lo")) / self._tensor("contour:scale")
+
+    def physical_contour(self, normalized: torch.Tensor) -> torch.Tensor:
+        """(B, 32) normalized -> C (inverse of ``contour_values``)."""
+        return normalized * self._tensor("contour:scale") + self._tensor("contour:lo")
+
     def strategy(self, rows: torch.Tensor, row_present: torch.Tensor) -> torch.Tensor:
         """(B, 3, 3) physical rows -> normalized (B, 9).
 
@@ -304,6 +316,7 @@ class TensorSet:
     strategy: torch.Tensor  # (S, 9) normalized
     targets: torch.Tensor  # (S, 6, 21, 11) normalized
     samples: Samples  # the physical values they came from
+    next_contour: torch.Tensor  # (S, 32) normalized s_k (the contour head's target)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -319,17 +332,20 @@ def to_tensors(samples: Samples, norm: Normalization) -> TensorSet:
         strategy=norm.strategy(torch.from_numpy(samples.rows), row_present).contiguous(),
         targets=norm.outputs(torch.from_numpy(samples.targets)).contiguous(),
         samples=samples,
+        next_contour=norm.contour_values(torch.from_numpy(samples.next_contour_c)).contiguous(),
     )
 
 
 def concat_tensors(parts: list[TensorSet]) -> TensorSet:
     """Several splits as one (e.g. ``all``)."""
-    names = ("contours_c", "contour_present", "rows", "row_present", "targets", "cycle", "k")
+    names = ("contours_c", "contour_present", "rows", "row_present", "targets", "cycle", "k",
+             "next_contour_c")
     samples = Samples(*(np.concatenate([getattr(p.samples, n) for p in parts]) for n in names))
     return TensorSet(contours=torch.cat([p.contours for p in parts]),
                      contour_present=torch.cat([p.contour_present for p in parts]),
                      strategy=torch.cat([p.strategy for p in parts]),
-                     targets=torch.cat([p.targets for p in parts]), samples=samples)
+                     targets=torch.cat([p.targets for p in parts]), samples=samples,
+                     next_contour=torch.cat([p.next_contour for p in parts]))
 
 
 @dataclass(frozen=True)
@@ -349,8 +365,15 @@ class Augmentation:
     def apply(self, contours: torch.Tensor, present: torch.Tensor, norm: Normalization,
               generator: torch.Generator) -> torch.Tensor:
         """Perturbed copy of a normalized (B, 3, 32) batch; draws only from ``generator``."""
+        return self.apply_with_sigma(contours, present, norm, generator)[0]
+
+    def apply_with_sigma(self, contours: torch.Tensor, present: torch.Tensor,
+                         norm: Normalization, generator: torch.Generator
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``apply``, and the (B, 1, 1) noise sigma (K) each sample was given."""
         batch = contours.shape[0]
         out = contours
+        sigma = torch.zeros(batch, 1, 1)
         if self.noise_max_k > 0:
             sigma = torch.rand(batch, 1, 1, generator=generator) * self.noise_max_k
             noise = torch.randn(contours.shape, generator=generator) * sigma
@@ -360,7 +383,7 @@ class Augmentation:
             drop = torch.rand(batch, N_CONTOURS, generator=generator) < self.p_missing
             drop[:, -1] = False
             out = torch.where(drop[:, :, None], torch.zeros(()), out)
-        return out
+        return out, sigma
 
 
 @dataclass(frozen=True)

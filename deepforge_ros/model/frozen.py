@@ -40,7 +40,14 @@ from threadpoolctl import ThreadpoolController
 from torch import nn
 
 from deepforge_ros import layout
-from deepforge_ros.model.network import N_CONTOURS, N_STRATEGY_COLS, N_STRATEGY_ROWS, DeepForgeNet
+from deepforge_ros.model.network import (
+    N_CONTOURS,
+    N_OUTPUTS,
+    N_STRATEGY_COLS,
+    N_STRATEGY_ROWS,
+    SCALE_FLOOR,
+    DeepForgeNet,
+)
 
 Float32Array = npt.NDArray[np.float32]
 IndexArray = npt.NDArray[np.intp]
@@ -123,10 +130,20 @@ class FrozenNetwork:
         self._w1_contour = np.ascontiguousarray(first[:, :n_sequence].T)  # (512, H1)
         self._w1_strategy = np.ascontiguousarray(first[:, n_sequence:].T)  # (9, H1)
         self._b1 = _f32(linears[0].bias)
-        # Later layers as (in, out) weights: y = x @ w + b.
+        # Later layers as (in, out) weights: y = x @ w + b. The output layer keeps the fields'
+        # columns; the contour head's columns (if any) are kept apart.
         self._layers = [(np.ascontiguousarray(_f32(m.weight).T), _f32(m.bias))
                         for m in linears[1:]]
-        self.n_outputs = linears[-1].out_features
+        weight, bias = self._layers[-1]
+        self._layers[-1] = (np.ascontiguousarray(weight[:, :N_OUTPUTS]), bias[:N_OUTPUTS])
+        self._contour_out = ((np.ascontiguousarray(weight[:, N_OUTPUTS:]), bias[N_OUTPUTS:])
+                             if config.contour_head else None)
+        self._scale = None
+        if network.scale is not None:
+            low, high = network.scale[0], network.scale[1]
+            self._scale = (np.ascontiguousarray(_f32(low.weight).T), _f32(low.bias),
+                           np.ascontiguousarray(_f32(high.weight).T), _f32(high.bias))
+        self.n_outputs = N_OUTPUTS
 
     def output_subset(self, indices: npt.ArrayLike) -> OutputSubset:
         """The output-layer columns of some flat output indices (for ``decode``)."""
@@ -235,6 +252,36 @@ class FrozenNetwork:
         out = product(hidden, weight)
         out += bias
         return out
+
+    @property
+    def has_heads(self) -> bool:
+        """Whether the network has both the contour and the scale head."""
+        return self._contour_out is not None and self._scale is not None
+
+    def heads(self, hidden: Float32Array
+              ) -> tuple[Float32Array, Float32Array, Float32Array]:
+        """(M, H_last) last hidden layer -> the contour and scale heads (normalized).
+
+        Returns:
+            (M, 32) the next contour, (M, 1386) the fields' Laplace scales and (M, 32) the
+            contour's (softplus + floor, as ``DeepForgeNet.forward_all``).
+
+        Raises:
+            ValueError: the network has no such heads.
+        """
+        if self._contour_out is None or self._scale is None:
+            raise ValueError("this network has no contour and scale heads (train it with "
+                             "--uncertainty)")
+        weight, bias = self._contour_out
+        contour = product(hidden, weight)
+        contour += bias
+        w_low, b_low, w_high, b_high = self._scale
+        raw = product(product(hidden, w_low) + b_low, w_high)
+        raw += b_high
+        # softplus, stable for both signs: max(x, 0) + log1p(exp(-|x|))
+        scale = np.maximum(raw, 0.0) + np.log1p(np.exp(-np.abs(raw)))
+        scale += np.float32(SCALE_FLOOR)
+        return contour, scale[:, :N_OUTPUTS], scale[:, N_OUTPUTS:]
 
     def decode(self, pre_activation: Float32Array, outputs: OutputSubset | None = None
                ) -> Float32Array:

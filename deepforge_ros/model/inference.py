@@ -40,6 +40,8 @@ from deepforge_ros.model.checkpoint import Checkpoint, load_checkpoint
 from deepforge_ros.model.data import window
 from deepforge_ros.model.frozen import BlasThreads, FrozenNetwork, OutputSubset
 from deepforge_ros.model.network import N_CONTOURS, N_STRATEGY_COLS, N_STRATEGY_ROWS
+from deepforge_ros.model.onnx_runtime import OnnxError, OnnxNetwork, sidecar_path
+from deepforge_ros.model.uncertainty import DEFAULT_LEVEL, Bounds, bounds, consistency
 
 DEFAULT_CHECKPOINT_NAME = "deepforge_default.pt"
 PACKAGE = "deepforge_ros"
@@ -47,6 +49,7 @@ PACKAGE = "deepforge_ros"
 CONTOUR_MIN_C = 20.0
 CONTOUR_MAX_C = 1600.0
 ArrayLike = npt.ArrayLike | torch.Tensor
+BACKENDS = ("auto", "onnx", "numpy")
 
 
 def default_checkpoint_candidates() -> list[Path]:
@@ -360,14 +363,43 @@ class HiddenState:
         return len(self.activations)
 
 
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """A prediction with what the sensor knows about its own error (physical units).
+
+    Attributes:
+        states: (B, 6, 21, 11) the fields.
+        scale: (B, 6, 21, 11) their Laplace scales (the spread before calibration).
+        next_contour_c: (B, 32) the contour s_k the camera should see at the end of wait k.
+        contour_scale_k: (B, 32) its scale, IR noise included.
+        bounds: the calibrated bounds at the sensor's coverage level (None: the checkpoint
+            was not calibrated).
+    """
+
+    states: npt.NDArray[np.float32]
+    scale: npt.NDArray[np.float32]
+    next_contour_c: npt.NDArray[np.float32]
+    contour_scale_k: npt.NDArray[np.float32]
+    bounds: Bounds | None
+
+
 class SoftSensor:
     """A loaded soft sensor (network + normalization).
 
     ``network`` is the checkpoint's torch module (training, evaluation); predictions use the
     float32 numpy copy made here (``frozen``), so later edits of ``network`` are not seen.
+
+    ``backend`` chooses what runs ``predict`` and ``estimate`` (the graph's batch-1 calls):
+    "onnx" the checkpoint's ONNX sidecar on onnxruntime (``onnx_runtime``; an error if it is
+    missing or stale), "numpy" the frozen copy, "auto" (default) the sidecar when it is there
+    and current, else numpy (``backend_note`` says why). The MPC's factorized calls
+    (``encode``, ``hidden``, ``outputs``) always run on the frozen copy.
     """
 
-    def __init__(self, checkpoint: Checkpoint, num_threads: int | None = 1) -> None:
+    def __init__(self, checkpoint: Checkpoint, num_threads: int | None = 1,
+                 backend: str = "auto") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.checkpoint = checkpoint
         self.network = checkpoint.network.eval()
         self.normalization = checkpoint.normalization
@@ -384,12 +416,51 @@ class SoftSensor:
         cells = layout.N_ROWS * layout.N_COLS
         self._output_lo, self._output_scale = np.repeat(lo, cells), np.repeat(scale, cells)
         self._subsets: dict[bytes, OutputSubset] = {}
+        self.calibration = checkpoint.calibration
+        self.level = DEFAULT_LEVEL
+        self._onnx: OnnxNetwork | None = None
+        self.backend_note = ""
+        if backend != "numpy":
+            try:
+                if checkpoint.path is None:
+                    raise OnnxError("the checkpoint has no file, so no ONNX sidecar")
+                onnx_path = sidecar_path(checkpoint.path)
+                if not onnx_path.is_file():
+                    raise OnnxError(f"no ONNX sidecar {onnx_path} (deepforge export-onnx)")
+                self._onnx = OnnxNetwork(onnx_path, checkpoint.model_id, num_threads or 1)
+            except OnnxError as error:
+                if backend == "onnx":
+                    raise
+                self.backend_note = f"numpy backend: {error}"
 
     @classmethod
-    def load(cls, path: Path | str | None = None, num_threads: int | None = 1) -> SoftSensor:
+    def load(cls, path: Path | str | None = None, num_threads: int | None = 1,
+             backend: str = "auto") -> SoftSensor:
         """From a checkpoint file (default: the shipped ``deepforge_default.pt``)."""
         return cls(load_checkpoint(path if path is not None else default_checkpoint_path()),
-                   num_threads)
+                   num_threads, backend)
+
+    @property
+    def backend(self) -> str:
+        """What runs ``predict`` and ``estimate``: "onnx" or "numpy"."""
+        return "onnx" if self._onnx is not None else "numpy"
+
+    @property
+    def has_uncertainty(self) -> bool:
+        """Whether the network has the contour and scale heads (``estimate`` works)."""
+        return self.frozen.has_heads
+
+    def alarm_threshold(self, contour_index: int) -> float:
+        """The mismatch alarm's threshold for contour s_k (k = 1..3; NaN: not calibrated)."""
+        if self.calibration is None or not 1 <= contour_index <= layout.N_STROKES:
+            return math.nan
+        return float(self.calibration.alarm_threshold[contour_index - 1])
+
+    @staticmethod
+    def consistency(measured_c: npt.ArrayLike, estimate: Estimate, sample: int = 0) -> float:
+        """The mismatch statistic of a measured contour against an estimate's prediction."""
+        return float(consistency(measured_c, estimate.next_contour_c[sample],
+                                 estimate.contour_scale_k[sample]))
 
     @property
     def model_id(self) -> str:
@@ -399,6 +470,8 @@ class SoftSensor:
     def info(self) -> dict[str, Any]:
         """JSON-ready identity of the model: id, path, architecture, contour key, dataset hash."""
         return {"model_id": self.model_id, "path": str(self.checkpoint.path),
+                "backend": self.backend, "uncertainty": self.has_uncertainty,
+                "calibrated": self.calibration is not None,
                 "architecture": self.checkpoint.config.to_dict(),
                 "contour_key": self.checkpoint.dataset.get("contour_key"),
                 "dataset_sha256": self.checkpoint.dataset.get("sha256")}
@@ -415,6 +488,57 @@ class SoftSensor:
             ValueError: inputs that break the rules of ``check_contours``, ``check_rows`` or
                 ``check_pairing``, or batches of different sizes.
         """
+        c, s = self._checked_normalized(contours_c, strategy_rows)
+        if self._onnx is not None:
+            out = np.asarray(self._onnx.run(c, s)[0]).reshape(len(c), -1)
+        else:
+            changed = self._threads.set(self.num_threads)
+            try:
+                pre = self.frozen.encode(c)
+                pre += self.frozen.strategy_part(s)
+                out = self.frozen.decode(pre)
+            finally:
+                self._threads.restore(changed)
+        return self._physical(out, None).reshape(-1, *layout.STATE_SHAPE)
+
+    def estimate(self, contours_c: ArrayLike, strategy_rows: ArrayLike) -> Estimate:
+        """``predict`` with the next contour, the scales and the calibrated bounds.
+
+        The inputs and their checks are ``predict``'s.
+
+        Raises:
+            ValueError: bad inputs (as ``predict``), or a network without the heads.
+        """
+        if not self.has_uncertainty:
+            raise ValueError("this soft sensor has no uncertainty heads (train it with "
+                             "--uncertainty)")
+        c, s = self._checked_normalized(contours_c, strategy_rows)
+        if self._onnx is not None and self._onnx.has_heads:
+            states, contour, state_scale, contour_scale = (
+                np.asarray(a).reshape(len(c), -1) for a in self._onnx.run(c, s))
+        else:
+            changed = self._threads.set(self.num_threads)
+            try:
+                pre = self.frozen.encode(c)
+                pre += self.frozen.strategy_part(s)
+                hidden = self.frozen.hidden(pre)
+                states = self.frozen.output(hidden)
+                contour, state_scale, contour_scale = self.frozen.heads(hidden)
+            finally:
+                self._threads.restore(changed)
+        shape = (-1, *layout.STATE_SHAPE)
+        physical = self._physical(states, None).reshape(shape)
+        scale = (state_scale * self._output_scale).reshape(shape)
+        contour_c = contour * self._contour_scale + self._contour_lo
+        contour_k = contour_scale * self._contour_scale
+        bound = (bounds(self.calibration, physical, scale, self.level)
+                 if self.calibration is not None else None)
+        return Estimate(physical, scale.astype(np.float32), contour_c.astype(np.float32),
+                        contour_k.astype(np.float32), bound)
+
+    def _checked_normalized(self, contours_c: ArrayLike, strategy_rows: ArrayLike
+                            ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """Checked, normalized (B, 3, 32) contours and (B, 9) strategy of a batch."""
         contours, rows = _batched(contours_c, strategy_rows)
         if len(rows) != len(contours):
             raise ValueError(f"batch sizes differ: {len(contours)} contours, {len(rows)} "
@@ -422,15 +546,8 @@ class SoftSensor:
         contour_present = check_contours(contours)
         row_present, stroke_one = check_rows(rows)
         check_pairing(contour_present, row_present)
-        changed = self._threads.set(self.num_threads)
-        try:
-            pre = self.frozen.encode(self._normalized_contours(contours, contour_present))
-            pre += self.frozen.strategy_part(self._normalized_rows(rows, row_present,
-                                                                   stroke_one))
-            out = self.frozen.decode(pre)
-        finally:
-            self._threads.restore(changed)
-        return self._physical(out, None).reshape(-1, *layout.STATE_SHAPE)
+        return (self._normalized_contours(contours, contour_present),
+                self._normalized_rows(rows, row_present, stroke_one))
 
     def encode(self, contours_c: ArrayLike) -> ContourEncoding:
         """Run checked (P, 3, 32) contour windows (C) through the network's contour branch.

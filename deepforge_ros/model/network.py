@@ -7,6 +7,16 @@ layers) -> Linear 1386 -> (B, 6, 21, 11). Inputs and outputs are min-max normali
 
 The paper's caption also says "stride 2x2"; a stride of 2 would not keep the 32 points that the
 GRU's 32 x 16 = 512 flatten needs, so the reference uses stride 1 (the shapes of its table).
+
+Beyond the paper, two optional heads make the sensor say when it is wrong
+(``NetworkConfig.contour_head``, ``scale_rank``):
+- a contour head: the last linear layer also predicts the next contour s_k the camera will see
+  at the end of wait k (32 more outputs, in the contour normalization), so the residual of the
+  measured contour against it is a live consistency check of the model against the press;
+- a scale head: from the last hidden layer, detached (the point prediction trains exactly as
+  without it), a rank-``scale_rank`` linear map gives a Laplace scale per output and per
+  contour point (softplus, normalized units), the spread the conformal calibration
+  (``model.uncertainty``) turns into bounds with a stated coverage.
 """
 
 from __future__ import annotations
@@ -46,6 +56,8 @@ class NetworkConfig:
     hidden_sizes: tuple[int, ...] = (1024, 512, 1024)
     dropout: float = 0.1
     relu_after_gru: bool = False
+    contour_head: bool = False
+    scale_rank: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "conv_channels", tuple(int(c) for c in self.conv_channels))
@@ -58,10 +70,25 @@ class NetworkConfig:
             raise ValueError("conv_channels and gru_hidden must be positive")
         if not self.hidden_sizes or min(self.hidden_sizes) < 1:
             raise ValueError("hidden_sizes must be a non-empty list of positive widths")
+        if self.scale_rank < 0:
+            raise ValueError(f"scale_rank must be >= 0, got {self.scale_rank}")
+
+    @property
+    def n_head_outputs(self) -> int:
+        """Width of the last linear layer: the fields, then the next contour if predicted."""
+        return N_OUTPUTS + (layout.N_CONTOUR if self.contour_head else 0)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain types only (stored in checkpoints, loadable with weights_only)."""
+        """Plain types only (stored in checkpoints, loadable with weights_only).
+
+        The optional heads appear only when present, so a paper network's dictionary (and
+        the model id hashed from it) is what it was before the heads existed.
+        """
         out = asdict(self)
+        if not self.contour_head:
+            out.pop("contour_head")
+        if not self.scale_rank:
+            out.pop("scale_rank")
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
     @classmethod
@@ -78,6 +105,22 @@ class NetworkConfig:
         values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
                                   for k, v in data.items()}
         return cls(**values)
+
+
+SCALE_FLOOR = 1e-4  # smallest Laplace scale of the scale head (normalized units)
+
+
+@dataclass(frozen=True)
+class NetOutputs:
+    """Everything the network predicts for a batch, in normalized units.
+
+    ``contour`` and the scales are None when the network has no such head.
+    """
+
+    states: torch.Tensor  # (B, 6, 21, 11)
+    contour: torch.Tensor | None = None  # (B, 32): the next contour s_k
+    state_scale: torch.Tensor | None = None  # (B, 6, 21, 11) Laplace scale
+    contour_scale: torch.Tensor | None = None  # (B, 32)
 
 
 class DeepForgeNet(nn.Module):
@@ -100,8 +143,19 @@ class DeepForgeNet(nn.Module):
         layers: list[nn.Module] = []
         for width_in, width_out in itertools.pairwise(widths):
             layers += [nn.Linear(width_in, width_out), nn.ReLU(), nn.Dropout(c.dropout)]
-        layers.append(nn.Linear(widths[-1], N_OUTPUTS))
+        layers.append(nn.Linear(widths[-1], c.n_head_outputs))
         self.head = nn.Sequential(*layers)
+        n_scales = c.n_head_outputs
+        self.scale: nn.Sequential | None = (
+            nn.Sequential(nn.Linear(widths[-1], c.scale_rank), nn.Linear(c.scale_rank, n_scales))
+            if c.scale_rank > 0 else None)
+
+    def _joint(self, contours: torch.Tensor, strategy: torch.Tensor) -> torch.Tensor:
+        features = self.conv(contours)  # (B, C, 32)
+        sequence, _ = self.gru(features.transpose(1, 2))  # along the points: (B, 32, hidden)
+        if self.config.relu_after_gru:
+            sequence = torch.relu(sequence)
+        return torch.cat((sequence.flatten(1), strategy.flatten(1)), dim=1)
 
     def forward(self, contours: torch.Tensor, strategy: torch.Tensor) -> torch.Tensor:
         """Predict normalized (B, 6, 21, 11) states from (B, 3, 32) contours and (B, 9) rows.
@@ -109,12 +163,20 @@ class DeepForgeNet(nn.Module):
         The contours go through the 1-D convolutions and the GRU along the 32 points; its
         sequence and the strategy feed the fully connected head.
         """
-        features = self.conv(contours)  # (B, C, 32)
-        sequence, _ = self.gru(features.transpose(1, 2))  # along the points: (B, 32, hidden)
-        if self.config.relu_after_gru:
-            sequence = torch.relu(sequence)
-        joint = torch.cat((sequence.flatten(1), strategy.flatten(1)), dim=1)
-        return self.head(joint).view(-1, *layout.STATE_SHAPE)
+        out = self.head(self._joint(contours, strategy))
+        return out[:, :N_OUTPUTS].reshape(-1, *layout.STATE_SHAPE)
+
+    def forward_all(self, contours: torch.Tensor, strategy: torch.Tensor) -> NetOutputs:
+        """All heads: the states, the next contour and the Laplace scales (normalized)."""
+        hidden = self.head[:-1](self._joint(contours, strategy))
+        out = self.head[-1](hidden)
+        states = out[:, :N_OUTPUTS].reshape(-1, *layout.STATE_SHAPE)
+        contour = out[:, N_OUTPUTS:] if self.config.contour_head else None
+        if self.scale is None:
+            return NetOutputs(states, contour)
+        scale = nn.functional.softplus(self.scale(hidden.detach())) + SCALE_FLOOR
+        return NetOutputs(states, contour, scale[:, :N_OUTPUTS].reshape(-1, *layout.STATE_SHAPE),
+                          scale[:, N_OUTPUTS:] if self.config.contour_head else None)
 
 
 def parameter_count(network: nn.Module) -> int:

@@ -30,13 +30,21 @@ from deepforge_ros import layout
 from deepforge_ros.dataset import Dataset
 from deepforge_ros.model import evaluate as evaluation
 from deepforge_ros.model.checkpoint import save_checkpoint
-from deepforge_ros.model.data import Augmentation, ContourNorm, Prepared, TensorSet, prepare
+from deepforge_ros.model.data import (
+    Augmentation,
+    ContourNorm,
+    Normalization,
+    Prepared,
+    TensorSet,
+    prepare,
+)
 from deepforge_ros.model.network import (
     DeepForgeNet,
     NetworkConfig,
     build_network,
     parameter_count,
 )
+from deepforge_ros.model.uncertainty import Calibration, calibrate
 
 LrSchedule = Literal["none", "plateau", "cosine"]
 RESUME_FORMAT = "deepforge-train-resume"
@@ -72,6 +80,9 @@ class TrainSettings:
     # Per-channel weights of the MAE (layout.CHANNELS order); all 1 is the paper's plain MAE.
     # The loss is their weighted mean, so equal weights of any size give the same loss.
     loss_weights: tuple[float, ...] = (1.0,) * layout.N_CHANNELS
+    # Weight of the contour head's MAE (its 32 outputs against the 1386 fields' mean); the
+    # scale head learns from a Laplace likelihood on detached features and moves nothing else.
+    contour_loss_weight: float = 0.1
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
@@ -154,6 +165,74 @@ def mean_loss(network: DeepForgeNet, tensors: TensorSet, batch_size: int = 1024,
             error = (pred - tensors.targets[start:stop]).abs()
             total += float((error if weights is None else error * weights).sum())
     return total / tensors.targets.numel()
+
+
+def _heads_loss(network: DeepForgeNet, data: TensorSet, batch: torch.Tensor,
+                augmentation: Augmentation, norm: Normalization, generator: torch.Generator,
+                weights: torch.Tensor, contour_weight: float) -> torch.Tensor:
+    """The loss of a network with the contour and scale heads, on one augmented batch.
+
+    The fields' weighted MAE (the paper's loss), plus ``contour_weight`` x the contour head's
+    MAE against the noise-free next contour, plus the Laplace negative log-likelihood of the
+    scales given the (detached) predictions; the contour's scale sees the next contour with
+    the batch's IR noise, as the camera will measure it.
+    """
+    noisy, sigma = augmentation.apply_with_sigma(data.contours[batch],
+                                                 data.contour_present[batch], norm, generator)
+    out = network.forward_all(noisy, data.strategy[batch])
+    targets = data.targets[batch]
+    loss = ((out.states - targets).abs() * weights).mean()
+    if out.contour is not None:
+        target_contour = data.next_contour[batch]
+        loss = loss + contour_weight * (out.contour - target_contour).abs().mean()
+        measured = target_contour + torch.randn(target_contour.shape, generator=generator) \
+            * sigma[:, :, 0] / norm.contour_scale()
+        if out.contour_scale is not None:
+            loss = loss + _laplace_nll(out.contour.detach(), out.contour_scale, measured)
+    if out.state_scale is not None:
+        loss = loss + _laplace_nll(out.states.detach(), out.state_scale, targets)
+    return loss
+
+
+def _laplace_nll(mean: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean negative log-likelihood of a Laplace distribution (up to log 2)."""
+    return ((target - mean).abs() / scale + torch.log(scale)).mean()
+
+
+def calibrate_network(network: DeepForgeNet, data: TensorSet, norm: Normalization,
+                      noise_max_k: float, seed: int, batch_size: int = 1024) -> Calibration:
+    """Split-conformal calibration of a network's bounds and alarm on held-out samples.
+
+    The inputs and the measured next contour carry IR noise as in training (sigma uniform in
+    [0, ``noise_max_k``] per sample, seeded), no missing contours.
+    """
+    from deepforge_ros.spec import load_spec
+
+    generator = torch.Generator().manual_seed(seed)
+    noise = Augmentation(noise_max_k, 0.0)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("mu", "b", "cm", "cmu", "cb")}
+    network.eval()
+    with torch.inference_mode():
+        for start in range(0, len(data), batch_size):
+            index = torch.arange(start, min(start + batch_size, len(data)))
+            noisy, sigma = noise.apply_with_sigma(data.contours[index],
+                                                  data.contour_present[index], norm, generator)
+            out = network.forward_all(noisy, data.strategy[index])
+            assert out.contour is not None and out.state_scale is not None
+            assert out.contour_scale is not None
+            out_scale = norm.lo_and_scale("output")[1][None, :, None, None]
+            c_scale = norm.contour_scale().numpy()
+            parts["mu"].append(norm.physical_outputs(out.states).numpy())
+            parts["b"].append(out.state_scale.numpy() * out_scale)
+            clean = torch.from_numpy(data.samples.next_contour_c[index.numpy()])
+            measured = clean + torch.randn(clean.shape, generator=generator) * sigma[:, :, 0]
+            parts["cm"].append(measured.numpy())
+            parts["cmu"].append(norm.physical_contour(out.contour).numpy())
+            parts["cb"].append(out.contour_scale.numpy() * c_scale)
+    joined = {k: np.concatenate(v) for k, v in parts.items()}
+    return calibrate(data.samples.targets, joined["mu"], joined["b"], joined["cm"],
+                     joined["cmu"], joined["cb"], data.samples.k, load_spec().mask,
+                     n_cycles=len(np.unique(data.samples.cycle)), noise_max_k=noise_max_k)
 
 
 def _scheduler(optimizer: torch.optim.Optimizer, settings: TrainSettings) -> Any:
@@ -250,12 +329,14 @@ def train(
     settings: TrainSettings | None = None,
     progress: bool = True,
     prepared: Prepared | None = None,
+    onnx: bool = False,
 ) -> TrainResult:
     """Train, keep the best validation weights, write the checkpoint and the loss curves.
 
     ``settings`` (if given) supplies the other options; the explicit arguments override its
     epochs, batch size, lr, seed and patience. ``prepared`` skips loading the dataset again
-    (tests, sweeps); it must come from ``dataset_path``.
+    (tests, sweeps); it must come from ``dataset_path``. ``onnx`` also writes the ONNX sidecar
+    (``onnx_runtime``, about 10 s), what ``deepforge train`` does.
     """
     base = settings or TrainSettings()
     settings = replace(base, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
@@ -272,11 +353,17 @@ def train(
     torch.set_num_threads(settings.num_threads)
     torch.use_deterministic_algorithms(True)
     try:
-        return _run(settings, config, output, data, train_set, val_set, dataset_sha, resume,
-                    progress)
+        result = _run(settings, config, output, data, train_set, val_set, dataset_sha, resume,
+                      progress)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
+    if onnx:
+        from deepforge_ros.model.checkpoint import load_checkpoint
+        from deepforge_ros.model.onnx_runtime import export_onnx, sidecar_path
+
+        export_onnx(load_checkpoint(output).network, result.model_id, sidecar_path(output))
+    return result
 
 
 def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Prepared,
@@ -316,6 +403,7 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
         bar = tqdm(total=settings.epochs, initial=start_epoch, unit="epoch", desc="train")
     n_train = len(train_set)
     weights = settings.channel_weights()
+    heads = config.contour_head or config.scale_rank > 0
     for epoch in range(start_epoch, settings.epochs):
         if stopped_early:
             break
@@ -323,10 +411,15 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
         network.train()
         total = 0.0
         for batch in torch.randperm(n_train, generator=generator).split(settings.batch_size):
-            contours = augmentation.apply(train_set.contours[batch],
-                                          train_set.contour_present[batch], norm, generator)
-            pred = network(contours, train_set.strategy[batch])
-            loss = ((pred - train_set.targets[batch]).abs() * weights).mean()
+            if heads:
+                loss = _heads_loss(network, train_set, batch, augmentation, norm, generator,
+                                   weights, settings.contour_loss_weight)
+            else:
+                contours = augmentation.apply(train_set.contours[batch],
+                                              train_set.contour_present[batch], norm,
+                                              generator)
+                pred = network(contours, train_set.strategy[batch])
+                loss = ((pred - train_set.targets[batch]).abs() * weights).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -363,6 +456,10 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
         bar.close()
     network.load_state_dict(best_state)
     network.eval()
+    calibration = None
+    if config.contour_head and config.scale_rank > 0 and len(val_set):
+        calibration = calibrate_network(network, val_set, norm, settings.noise_max_k,
+                                        seed=settings.seed + 2)
     metrics: dict[str, Any] = {"best_val_loss": best_val, "best_epoch": best_epoch}
     for split in ("val", "test"):
         if len(data.splits[split]):
@@ -381,7 +478,7 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
         "history_final": history[-1] if history else {},
     }
     model_id = save_checkpoint(output, network, norm, dataset=data.identity, training=training,
-                               metrics=metrics)
+                               metrics=metrics, calibration=calibration)
     weighted = {name: w for name, w in zip(layout.CHANNELS, settings.loss_weights, strict=True)
                 if w != 1.0}
     write_history(output, history, "loss weights: " + ", ".join(
