@@ -93,10 +93,37 @@ class Fields:
     model_id: str
     data: FloatArray  # (6, 21, 11) in layout.CHANNELS order
     inference_time_ms: float = 0.0
+    uncertainty: Uncertainty | None = None  # a soft sensor with uncertainty heads only
 
     def __post_init__(self) -> None:
         if self.data.shape != layout.STATE_SHAPE:
             raise ValueError(f"fields must be {layout.STATE_SHAPE}, got {self.data.shape}")
+        if self.uncertainty is not None and self.uncertainty.half_width.shape != self.data.shape:
+            raise ValueError(f"half widths must be {layout.STATE_SHAPE}, got "
+                             f"{self.uncertainty.half_width.shape}")
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """What the soft sensor knows about its own error, with one estimate y_k.
+
+    Attributes:
+        coverage: the probability the bounds hold with (on presses like the calibration ones).
+        half_width: (6, 21, 11) data +- half_width covers each node's true value.
+        grain_a_upper_um: upper bound of the largest grain size in field A (all nodes at once).
+        consistency: the mismatch statistic of the newest checked contour (s_(k-1)) against
+            the sensor's own prediction of it; NaN when none was checked yet.
+        consistency_threshold: the alarm threshold of that check (NaN: none).
+        mismatch_alarm: a check of this part so far was above its threshold: the press does
+            not behave as the presses the sensor was trained on.
+    """
+
+    coverage: float
+    half_width: FloatArray
+    grain_a_upper_um: float
+    consistency: float = float("nan")
+    consistency_threshold: float = float("nan")
+    mismatch_alarm: bool = False
 
 
 @dataclass(frozen=True)

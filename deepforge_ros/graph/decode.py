@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from deepforge_ros import layout
-from deepforge_ros.graph.data import Command, Contour, Event, Fields, Phase, Source
+from deepforge_ros.graph.data import Command, Contour, Event, Fields, Phase, Source, Uncertainty
 
 NS = 1_000_000_000
 
@@ -62,7 +62,25 @@ def fields_from_msg(msg: Any) -> Fields:
                          f"{layout.STATE_SHAPE}")
     return Fields(stamp_ns(msg.header.stamp), msg.workpiece_id, int(msg.stroke_index),
                   Source(int(msg.source)), msg.model_id, data.reshape(layout.STATE_SHAPE),
-                  float(msg.inference_time_ms))
+                  float(msg.inference_time_ms), uncertainty_from_msg(msg))
+
+
+def uncertainty_from_msg(msg: Any) -> Uncertainty | None:
+    """The uncertainty a ``MicrostructureField`` carries; None without (or recorded before).
+
+    Raises:
+        ValueError: half widths of another size than the data.
+    """
+    coverage = float(getattr(msg, "coverage", 0.0))
+    if coverage <= 0.0:
+        return None
+    half = np.asarray(msg.half_width, dtype=np.float32)
+    if half.size != np.prod(layout.STATE_SHAPE):
+        raise ValueError(f"half_width has {half.size} values, expected the data's "
+                         f"{int(np.prod(layout.STATE_SHAPE))}")
+    return Uncertainty(coverage, half.reshape(layout.STATE_SHAPE),
+                       float(msg.grain_size_a_upper_um), float(msg.contour_consistency),
+                       float(msg.consistency_threshold), bool(msg.mismatch_alarm))
 
 
 def command_from_msg(msg: Any) -> Command:

@@ -7,6 +7,12 @@ extractor refuses gives an *invalid* contour with the reason (the controller the
 it has, or falls back). At WAIT_END k every input of y_k is known (contours s_(k-3)..s_(k-1),
 the strokes' upsetting, wait and transport times), so the network predicts the six fields y_k.
 
+A soft sensor with uncertainty heads (``SoftSensor.estimate``) also gives calibrated bounds
+with y_k and predicts the contour s_k the camera will see when wait k ends. When s_k is
+extracted (at the next stroke start), its mismatch statistic against that prediction is
+computed and compared with the model's threshold; the newest statistic and whether any check
+of the part was above its threshold travel with the next fields (``data.Uncertainty``).
+
 Frames and events travel on different topics, so an event may overtake its frame: a contour
 request waits until a frame at or just after the event's stamp (within ``max_frame_age_s``)
 has arrived, or ``frame_grace_s`` (wall time) has passed, and then uses the best frame it has.
@@ -27,14 +33,14 @@ import bisect
 import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from deepforge_ros import layout
 from deepforge_ros.graph.cycle import CycleTracker, EventRejectedError
-from deepforge_ros.graph.data import Contour, Event, Fields, Frame, Phase, Source
+from deepforge_ros.graph.data import Contour, Event, Fields, Frame, Phase, Source, Uncertainty
 from deepforge_ros.graph.guards import (
     ContourLimits,
     StampLimits,
@@ -44,6 +50,7 @@ from deepforge_ros.graph.guards import (
 )
 from deepforge_ros.ir import ContourExtractionError, ContourExtractionSettings, extract_contour
 from deepforge_ros.model.inference import decision_inputs
+from deepforge_ros.model.uncertainty import consistency
 
 NS = 1_000_000_000
 
@@ -85,6 +92,20 @@ def trained_contour_range(predictor: object) -> tuple[float, float] | None:
     return float(np.min(lo)), float(np.max(hi))
 
 
+@dataclass(frozen=True)
+class ContourCheck:
+    """One mismatch check: contour s_k measured against the sensor's prediction of it."""
+
+    contour_index: int
+    statistic: float
+    threshold: float
+
+    @property
+    def alarm(self) -> bool:
+        """Whether the statistic is above the threshold (NaN thresholds never alarm)."""
+        return bool(self.statistic > self.threshold)
+
+
 @dataclass
 class _Request:
     event: Event
@@ -107,6 +128,13 @@ class Estimator:
         self.counts: Counter[str] = Counter()  # inputs refused, by reason
         self.last_event_ns: int | None = None  # stamp of the newest accepted press event
         self._trained = trained_contour_range(predictor)
+        self.uncertain = bool(getattr(predictor, "has_uncertainty", False))
+        # The predicted next contour (C, its scale in K) per workpiece and contour index, and
+        # the checks of the measured ones against them.
+        self.expected: dict[str, dict[int, tuple[npt.NDArray[np.float32],
+                                                 npt.NDArray[np.float32]]]] = {}
+        self.checks: dict[str, dict[int, ContourCheck]] = {}
+        self.last_check: ContourCheck | None = None
 
     @property
     def plausibility(self) -> ContourLimits:
@@ -190,8 +218,9 @@ class Estimator:
             return [], []
         self.last_event_ns = event.stamp_ns
         self._purge(clock_ns)
-        for workpiece in [w for w in self.contours if w not in self.tracker.cycles]:
-            del self.contours[workpiece]  # the tracker let it go (bounded memory)
+        for store in (self.contours, self.expected, self.checks):
+            for workpiece in [w for w in store if w not in self.tracker.cycles]:
+                del store[workpiece]  # the tracker let it go (bounded memory)
         now = time.monotonic() if now is None else now
         fields: list[Fields] = []
         if event.phase == Phase.STROKE_START:
@@ -273,7 +302,27 @@ class Estimator:
         self.contours.setdefault(event.workpiece_id, {})[index] = contour
         if not contour.valid:
             self.warnings.append(f"{event.workpiece_id} s{index}: {contour.detail}")
+        else:
+            self._check(contour)
         return contour
+
+    def _check(self, contour: Contour) -> None:
+        """Check a measured contour against the sensor's prediction of it, if there is one."""
+        expected = self.expected.get(contour.workpiece_id, {}).get(contour.contour_index)
+        if expected is None:
+            return
+        predicted, scale = expected
+        statistic = float(consistency(contour.temperature_c, predicted, scale))
+        threshold = float(self.predictor.alarm_threshold(contour.contour_index))  # type: ignore[attr-defined]
+        check = ContourCheck(contour.contour_index, statistic, threshold)
+        self.checks.setdefault(contour.workpiece_id, {})[contour.contour_index] = check
+        self.last_check = check
+        if check.alarm:
+            self.counts["mismatch_alarms"] += 1
+            self.warnings.append(
+                f"{contour.workpiece_id} s{contour.contour_index}: mismatch alarm, contour "
+                f"consistency {statistic:.2f} above {threshold:.2f}: this press does not behave "
+                "as the presses the soft sensor was trained on")
 
     def _invalid(self, event: Event, index: int, reason: str, age: float,
                  stamp_ns: int | None = None) -> Contour:
@@ -290,15 +339,37 @@ class Estimator:
                                  f"contour s{k - 1} is missing")
             return None
         clock = time.perf_counter()
+        uncertainty = None
         try:
             c, r = decision_inputs(k, contours, rows)
-            state = np.asarray(self.predictor.predict(c[None], r[None]))[0]
+            if self.uncertain:
+                estimate = self.predictor.estimate(c[None], r[None])  # type: ignore[attr-defined]
+                state = estimate.states[0]
+                uncertainty = self._uncertainty(event.workpiece_id, k, estimate)
+            else:
+                state = np.asarray(self.predictor.predict(c[None], r[None]))[0]
         except ValueError as error:
             self.warnings.append(f"{event.workpiece_id} y{k}: not predicted: {error}")
             return None
         elapsed_ms = (time.perf_counter() - clock) * 1000.0
         return Fields(event.stamp_ns, event.workpiece_id, k, Source.SOFT_SENSOR,
-                      self.predictor.model_id, state.astype(np.float32), elapsed_ms)
+                      self.predictor.model_id, state.astype(np.float32), elapsed_ms,
+                      uncertainty)
+
+    def _uncertainty(self, workpiece: str, k: int, estimate: Any) -> Uncertainty | None:
+        """Keep the predicted s_k for its check; the bounds and the part's checks so far."""
+        self.expected.setdefault(workpiece, {})[k] = (estimate.next_contour_c[0],
+                                                      estimate.contour_scale_k[0])
+        if estimate.bounds is None:
+            return None
+        checks = self.checks.get(workpiece, {})
+        newest = checks[max(checks)] if checks else None
+        return Uncertainty(
+            float(estimate.bounds.level), estimate.bounds.half_width[0],
+            float(estimate.bounds.grain_a_upper_um[0]),
+            newest.statistic if newest else float("nan"),
+            newest.threshold if newest else float("nan"),
+            any(c.alarm for c in checks.values()))
 
     def drain_warnings(self) -> list[str]:
         """Return the warnings collected since the last call and forget them."""

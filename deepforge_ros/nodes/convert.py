@@ -84,6 +84,14 @@ def fields_to_msg(fields: Fields, frame_id: str = "workpiece") -> Microstructure
     msg.rows, msg.cols = layout.N_ROWS, layout.N_COLS
     msg.data = _f32(fields.data)
     msg.inference_time_ms = float(fields.inference_time_ms)
+    u = fields.uncertainty
+    msg.coverage = 0.0 if u is None else float(u.coverage)
+    msg.half_width = _f32(u.half_width) if u is not None else _f32(np.zeros(0))
+    nan = float("nan")
+    msg.grain_size_a_upper_um = nan if u is None else float(u.grain_a_upper_um)
+    msg.contour_consistency = nan if u is None else float(u.consistency)
+    msg.consistency_threshold = nan if u is None else float(u.consistency_threshold)
+    msg.mismatch_alarm = False if u is None else bool(u.mismatch_alarm)
     return msg
 
 

@@ -126,8 +126,13 @@ class SoftSensorNode(DeepForgeNode):
         # Warm-up: whatever loads lazily would otherwise delay the first cycle's decisions.
         warm = np.full((1, 3, layout.N_CONTOUR), 1100.0, dtype=np.float32)
         self.sensor.predict(warm, np.full((1, 3, 3), [0.1, 10.0, 0.0], dtype=np.float32))
-        self.get_logger().info(f"soft sensor ready: model {self.sensor.model_id} "
-                               f"({self.sensor.checkpoint.path})")
+        info = self.sensor.info()
+        self.get_logger().info(
+            f"soft sensor ready: model {self.sensor.model_id} ({self.sensor.checkpoint.path}), "
+            f"{info['backend']} backend, "
+            + ("calibrated bounds and mismatch alarm" if info["calibrated"] else
+               "no uncertainty (a point prediction only)")
+            + (f"; {self.sensor.backend_note}" if self.sensor.backend_note else ""))
 
     # ------------------------------------------------------------------ configuration
     @staticmethod
@@ -247,8 +252,11 @@ class SoftSensorNode(DeepForgeNode):
     def _values(self) -> dict[str, Any]:
         now = time.monotonic()
         age = "never" if self.last_frame_wall is None else f"{now - self.last_frame_wall:.1f}"
-        return {"model_id": self.sensor.model_id,
+        check = self.estimator.last_check
+        return {"model_id": self.sensor.model_id, "backend": self.sensor.backend,
                 "inference_time_ms": f"{self.last_inference_ms:.3f}", **self.counts,
+                "contour_consistency": "none" if check is None else f"{check.statistic:.3f}",
+                "consistency_threshold": "none" if check is None else f"{check.threshold:.3f}",
                 "frame_rate_hz": f"{self._frame_rate_hz(now):.2f}", "last_frame_age_s": age,
                 **self.estimator.counts, **self.sources.values()}
 
@@ -269,6 +277,12 @@ class SoftSensorNode(DeepForgeNode):
             self.diagnose(ERROR, f"every frame rejected: {self.last_problem}", self._values())
         elif self.last_implausible:
             self.diagnose(WARN, f"last contour refused, {self.last_implausible}", self._values())
+        elif self.estimator.last_check is not None and self.estimator.last_check.alarm:
+            check = self.estimator.last_check
+            self.diagnose(WARN, f"mismatch alarm: contour s{check.contour_index} consistency "
+                          f"{check.statistic:.2f} above {check.threshold:.2f} (the press does "
+                          "not behave as the presses the soft sensor was trained on)",
+                          self._values())
         else:
             self.diagnose(OK, "running", self._values())
         source = self.sources.status(now)

@@ -29,3 +29,11 @@ uint8 rows                       # N_ROWS
 uint8 cols                       # N_COLS
 float32[] data                   # N_CHANNELS * rows * cols values, (channel, row, col) row-major
 float32 inference_time_ms        # time the soft sensor needed for this prediction, ms (0 for truth)
+# What the soft sensor knows about its own error (soft sensor with uncertainty heads only;
+# otherwise coverage 0, half_width empty, the rest NaN / false):
+float32 coverage                 # probability the bounds below hold (e.g. 0.9), 0 = no bounds
+float32[] half_width             # same layout as data: data +- half_width covers each value
+float32 grain_size_a_upper_um    # upper bound of the largest grain size in field A, um
+float32 contour_consistency      # mismatch of the newest contour s_(k-1) with its prediction
+float32 consistency_threshold    # the alarm threshold of that statistic
+bool mismatch_alarm              # a check of this part was above its threshold: the press does not behave as the trained ones
