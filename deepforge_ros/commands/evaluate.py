@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,6 +25,25 @@ def _table(title: str, channels: dict[str, dict[str, float]]) -> list[str]:
     for name, row in channels.items():
         lines.append(f"  {name:<24} {row['mae']:>10.4g} +- {row['std']:<8.3g}{row['unit']:<2}"
                      f" {row['mae_pct']:>6.2f} +- {row['std_pct']:<6.2f} {row['max']:>10.4g}")
+    return lines
+
+
+def _uncertainty_lines(u: dict[str, Any]) -> list[str]:
+    lines = [f"calibrated bounds (split-conformal on {u['calibration']['n_cycles']} held-out "
+             f"cycles, IR noise up to {u['calibration']['noise_max_k']:g} K): nominal vs "
+             "empirical coverage",
+             f"  {'level':>6} {'grain A max':>12} {'bound - pred':>13}  per channel"]
+    for row in u["coverage"]:
+        channels = " ".join(f"{v:.3f}" for v in row["channels"].values())
+        lines.append(f"  {row['level']:>6.2f} {row['grain_a_max']:>12.3f} "
+                     f"{row['grain_a_bound_above_prediction_um']:>10.2f} um  {channels}")
+    alarm = u["alarm"]
+    per_check = ", ".join(f"s{k} {v['rate']:.3f} (median T {v['statistic_median']:.2f})"
+                          for k, v in alarm["per_check"].items())
+    lines.append(f"mismatch alarm (thresholds {', '.join(f'{t:.2f}' for t in alarm['thresholds'])}"
+                 f" at {alarm['false_rate_per_check_calibrated']:g} per check): flagged "
+                 f"{per_check}; cycles with an alarm {alarm['cycle_rate']:.3f} of "
+                 f"{alarm['cycles']}")
     return lines
 
 
@@ -57,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
         lines.append(f"  cycle {case['cycle']:>5} k {case['k']} {case['channel']:<24} "
                      f"{case['max_error']:.4g} {case['unit']} ({case['max_error_pct']:.1f} %) "
                      f"at node ({case['row']}, {case['col']})")
+    if "uncertainty" in report:
+        lines += _uncertainty_lines(report["uncertainty"])
     if "plot" in report:
         lines.append(f"figure: {report['plot']}")
     print("\n".join(lines))

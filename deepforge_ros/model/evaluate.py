@@ -1,5 +1,8 @@
 """Accuracy of a soft sensor on a dataset split, in the paper's terms (its Tables 5-6, Fig. 9).
 
+For a calibrated checkpoint (``uncertainty``) also the nominal vs empirical coverage of its
+bounds and the rates of its mismatch alarm, with IR noise on the inputs as in calibration.
+
 Per channel: MAE +- std of the absolute nodal errors (over all nodes of all samples) in
 physical units and in % of the channel's range, the range being max - min of the true values in
 the evaluated split (as the paper's Table "limit values and ranges"); the same per stroke k
@@ -10,20 +13,116 @@ with predicted / true / error fields for a few cases.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from deepforge_ros import layout
 from deepforge_ros.dataset import Dataset
 from deepforge_ros.model.checkpoint import Checkpoint, load_checkpoint
-from deepforge_ros.model.data import Normalization, TensorSet, concat_tensors, prepare
+from deepforge_ros.model.data import (
+    Augmentation,
+    Normalization,
+    TensorSet,
+    concat_tensors,
+    prepare,
+)
 from deepforge_ros.model.network import DeepForgeNet
+from deepforge_ros.model.uncertainty import Calibration, bounds, consistency
 from deepforge_ros.provenance import provenance
 
 DEFAULT_NOISE_K = 5.0
+
+
+@dataclass(frozen=True)
+class HeadOutputs:
+    """A network's heads on a split, in physical units, inputs with IR noise (numpy)."""
+
+    states: npt.NDArray[np.float32]  # (S, 6, 21, 11)
+    scale: npt.NDArray[np.float32]  # (S, 6, 21, 11)
+    contour_c: npt.NDArray[np.float32]  # (S, 32) the predicted next contour
+    contour_scale_k: npt.NDArray[np.float32]  # (S, 32)
+    measured_contour_c: npt.NDArray[np.float32]  # (S, 32) the next contour with the IR noise
+
+
+def heads_physical(network: DeepForgeNet, data: TensorSet, norm: Normalization,
+                   noise_max_k: float, seed: int, batch_size: int = 1024) -> HeadOutputs:
+    """All heads of a network on a split, the inputs with IR noise as the camera gives them.
+
+    Each sample gets one sigma, uniform in [0, ``noise_max_k``] K (seeded); its input contours
+    and its measured next contour carry Gaussian noise of that sigma (no missing contours).
+    """
+    generator = torch.Generator().manual_seed(seed)
+    noise = Augmentation(noise_max_k, 0.0)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("mu", "b", "c", "cb", "cm")}
+    out_scale = norm.lo_and_scale("output")[1][None, :, None, None]
+    c_scale = norm.contour_scale().numpy()
+    network.eval()
+    with torch.inference_mode():
+        for start in range(0, len(data), batch_size):
+            index = torch.arange(start, min(start + batch_size, len(data)))
+            noisy, sigma = noise.apply_with_sigma(data.contours[index],
+                                                  data.contour_present[index], norm, generator)
+            out = network.forward_all(noisy, data.strategy[index])
+            if out.contour is None or out.state_scale is None or out.contour_scale is None:
+                raise ValueError("the network has no contour and scale heads")
+            clean = torch.from_numpy(data.samples.next_contour_c[index.numpy()])
+            measured = clean + torch.randn(clean.shape, generator=generator) * sigma[:, :, 0]
+            parts["mu"].append(norm.physical_outputs(out.states).numpy())
+            parts["b"].append(out.state_scale.numpy() * out_scale)
+            parts["c"].append(norm.physical_contour(out.contour).numpy())
+            parts["cb"].append(out.contour_scale.numpy() * c_scale)
+            parts["cm"].append(measured.numpy())
+    joined = {k: np.concatenate(v).astype(np.float32) for k, v in parts.items()}
+    return HeadOutputs(joined["mu"], joined["b"], joined["c"], joined["cb"], joined["cm"])
+
+
+def uncertainty_report(calibration: Calibration, heads: HeadOutputs,
+                       targets: npt.NDArray[np.floating], ks: np.ndarray,
+                       cycles: np.ndarray) -> dict[str, Any]:
+    """Nominal vs empirical coverage of the bounds and the alarm rates on one split.
+
+    Coverage per level: per channel the fraction of node values inside mu +- q b, and for
+    field A the fraction of samples whose largest true grain size is below the bound. Alarm:
+    the fraction of checks (per k) and of cycles (any of their checks) above the threshold;
+    on presses like the calibration ones that is the false-alarm rate, on others the
+    detection rate.
+    """
+    g = layout.GRAIN_SIZE
+    mask = calibration.field_a_mask
+    true_max = targets[:, g][:, mask].max(axis=1)
+    coverage = []
+    for level in calibration.levels:
+        b = bounds(calibration, heads.states, heads.scale, level)
+        inside = np.abs(targets - heads.states) <= b.half_width
+        coverage.append({
+            "level": level,
+            "channels": {name: float(inside[:, c].mean())
+                         for c, name in enumerate(layout.CHANNELS)},
+            "grain_a_max": float(np.mean(true_max <= b.grain_a_upper_um)),
+            "grain_a_bound_above_prediction_um": float(np.mean(
+                b.grain_a_upper_um - heads.states[:, g][:, mask].max(axis=1))),
+        })
+    stat = consistency(heads.measured_contour_c, heads.contour_c, heads.contour_scale_k)
+    flagged = stat > calibration.alarm_threshold[np.asarray(ks) - 1]
+    per_k = {str(k): {"checks": int(np.sum(ks == k)),
+                      "rate": float(np.mean(flagged[ks == k])) if np.any(ks == k) else 0.0,
+                      "statistic_median": float(np.median(stat[ks == k]))
+                      if np.any(ks == k) else float("nan")}
+             for k in range(1, layout.N_STROKES + 1)}
+    ids = np.unique(cycles)
+    any_flag = np.array([flagged[cycles == c].any() for c in ids])
+    return {"levels": list(calibration.levels), "coverage": coverage,
+            "alarm": {"false_rate_per_check_calibrated": calibration.alarm_false_rate,
+                      "thresholds": calibration.alarm_threshold.tolist(),
+                      "per_check": per_k, "cycles": len(ids),
+                      "cycle_rate": float(any_flag.mean()) if len(ids) else 0.0},
+            "calibration": {"n_cycles": calibration.n_cycles,
+                            "noise_max_k": calibration.noise_max_k}}
 
 
 def predict_physical(network: DeepForgeNet, norm: Normalization, contours: torch.Tensor,
@@ -162,6 +261,11 @@ def evaluate(checkpoint: Checkpoint | Path | str, dataset: Dataset | Path | str,
                                  tensors.strategy)
         report["ir_noise"] = {"sigma_k": noise_k, "seed": noise_seed,
                               **_report(noisy, true, ks, cycles, ranges, n_worst)}
+    if ckpt.calibration is not None:
+        heads = heads_physical(ckpt.network, tensors, norm, ckpt.calibration.noise_max_k,
+                               seed=noise_seed + 1)
+        report["uncertainty"] = uncertainty_report(ckpt.calibration, heads,
+                                                   tensors.samples.targets, ks, cycles)
     if plot is not None:
         cases = pick_cases(pred, true, ks, ranges)
         plot_cases(plot, pred, true, cases, cycles, ks)

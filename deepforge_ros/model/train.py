@@ -200,38 +200,18 @@ def _laplace_nll(mean: torch.Tensor, scale: torch.Tensor, target: torch.Tensor) 
 
 
 def calibrate_network(network: DeepForgeNet, data: TensorSet, norm: Normalization,
-                      noise_max_k: float, seed: int, batch_size: int = 1024) -> Calibration:
+                      noise_max_k: float, seed: int) -> Calibration:
     """Split-conformal calibration of a network's bounds and alarm on held-out samples.
 
     The inputs and the measured next contour carry IR noise as in training (sigma uniform in
-    [0, ``noise_max_k``] per sample, seeded), no missing contours.
+    [0, ``noise_max_k``] per sample, seeded), no missing contours
+    (``evaluate.heads_physical``).
     """
     from deepforge_ros.spec import load_spec
 
-    generator = torch.Generator().manual_seed(seed)
-    noise = Augmentation(noise_max_k, 0.0)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("mu", "b", "cm", "cmu", "cb")}
-    network.eval()
-    with torch.inference_mode():
-        for start in range(0, len(data), batch_size):
-            index = torch.arange(start, min(start + batch_size, len(data)))
-            noisy, sigma = noise.apply_with_sigma(data.contours[index],
-                                                  data.contour_present[index], norm, generator)
-            out = network.forward_all(noisy, data.strategy[index])
-            assert out.contour is not None and out.state_scale is not None
-            assert out.contour_scale is not None
-            out_scale = norm.lo_and_scale("output")[1][None, :, None, None]
-            c_scale = norm.contour_scale().numpy()
-            parts["mu"].append(norm.physical_outputs(out.states).numpy())
-            parts["b"].append(out.state_scale.numpy() * out_scale)
-            clean = torch.from_numpy(data.samples.next_contour_c[index.numpy()])
-            measured = clean + torch.randn(clean.shape, generator=generator) * sigma[:, :, 0]
-            parts["cm"].append(measured.numpy())
-            parts["cmu"].append(norm.physical_contour(out.contour).numpy())
-            parts["cb"].append(out.contour_scale.numpy() * c_scale)
-    joined = {k: np.concatenate(v) for k, v in parts.items()}
-    return calibrate(data.samples.targets, joined["mu"], joined["b"], joined["cm"],
-                     joined["cmu"], joined["cb"], data.samples.k, load_spec().mask,
+    heads = evaluation.heads_physical(network, data, norm, noise_max_k, seed)
+    return calibrate(data.samples.targets, heads.states, heads.scale, heads.measured_contour_c,
+                     heads.contour_c, heads.contour_scale_k, data.samples.k, load_spec().mask,
                      n_cycles=len(np.unique(data.samples.cycle)), noise_max_k=noise_max_k)
 
 
