@@ -6,9 +6,10 @@ the scales' own calibration:
 
 - per channel, the score |y - mu| / b pooled over the nodes: ``mu +- q b`` covers a node's
   value with probability >= the level (marginal);
-- for field A, the one-sided simultaneous score max over its nodes of (d - mu_d) / b_d of the
-  grain size: ``max_A(mu_d + q b_d)`` bounds the largest grain size in field A with
-  probability >= the level (all nodes at once, so it bounds their maximum);
+- for field A, the one-sided score of its largest grain size, (max_A d - max_A mu) / b*, b* the
+  scale at the node of the largest prediction: ``max_A mu + q b*`` bounds the largest true
+  grain size in field A with probability >= the level, so every node of A is below it with
+  that probability (what the spec is judged on);
 - the contour consistency statistic T = mean over the 32 points of |measured - predicted| / b
   of the next contour s_k, per k: a threshold at its (1 - false-alarm rate) quantile flags a
   press that does not behave as the presses the sensor was trained on.
@@ -63,7 +64,7 @@ class Calibration:
     Attributes:
         levels: the coverage levels the quantiles are for.
         channel: (n_levels, 6) quantile of |y - mu| / b per channel.
-        field_a: (n_levels,) quantile of max over field A of (d - mu) / b of the grain size.
+        field_a: (n_levels,) quantile of (max_A d - max_A mu) / b* of the grain size.
         field_a_mask: (21, 11) the field A the bound was calibrated for.
         alarm_threshold: (3,) threshold of T for s1, s2, s3 at ``alarm_false_rate``.
         alarm_false_rate: the false-alarm rate per check the thresholds are set to.
@@ -86,8 +87,10 @@ class Calibration:
                   "alarm_threshold": (N_CHECKS,)}
         for name, shape in shapes.items():
             value = np.asarray(getattr(self, name), dtype=np.float64)
-            if value.shape != shape or np.isnan(value).any() or (value < 0).any():
-                raise ValueError(f"calibration {name} must be {shape} non-negative numbers")
+            negative = name != "field_a" and (value < 0).any()  # field A's may be < 0
+            if value.shape != shape or np.isnan(value).any() or negative:
+                raise ValueError(f"calibration {name} must be {shape} numbers"
+                                 + ("" if name == "field_a" else " >= 0"))
             object.__setattr__(self, name, value)
         mask = np.asarray(self.field_a_mask, dtype=bool)
         if mask.shape != (layout.N_ROWS, layout.N_COLS) or not mask.any():
@@ -150,8 +153,8 @@ def calibrate(targets: FloatArray, mean: FloatArray, scale: FloatArray,
     node_scores = np.abs(targets - mean) / scale  # (S, 6, 21, 11)
     channel = np.array([[conformal_quantile(node_scores[:, c], level)
                          for c in range(layout.N_CHANNELS)] for level in levels])
-    g = layout.GRAIN_SIZE
-    field_scores = ((targets[:, g] - mean[:, g]) / scale[:, g])[:, mask].max(axis=1)
+    top, top_scale = _field_a_top(mean, scale, mask)
+    field_scores = (targets[:, layout.GRAIN_SIZE][:, mask].max(axis=1) - top) / top_scale
     field_a = np.array([conformal_quantile(field_scores, level) for level in levels])
     stat = consistency(contour_measured_c, contour_mean_c, contour_scale_k)
     ks = np.asarray(k)
@@ -181,9 +184,19 @@ def bounds(calibration: Calibration, mean: FloatArray, scale: FloatArray,
     """The bounds of (B, 6, 21, 11) predictions and scales (physical units) at ``level``."""
     i = calibration.index(level)
     half = calibration.channel[i][None, :, None, None] * scale
+    top, top_scale = _field_a_top(mean, scale, calibration.field_a_mask)
+    upper = top + calibration.field_a[i] * top_scale
+    return Bounds(level, half.astype(np.float32), upper.astype(np.float32))
+
+
+def _field_a_top(mean: FloatArray, scale: FloatArray, mask: npt.NDArray[np.bool_]
+                 ) -> tuple[FloatArray, FloatArray]:
+    """(B,) the largest predicted grain size in field A and the scale at that node."""
     g = layout.GRAIN_SIZE
-    upper = (mean[:, g] + calibration.field_a[i] * scale[:, g])[:, calibration.field_a_mask]
-    return Bounds(level, half.astype(np.float32), upper.max(axis=1).astype(np.float32))
+    mu = np.asarray(mean)[:, g][:, mask]
+    b = np.asarray(scale)[:, g][:, mask]
+    at = np.argmax(mu, axis=1)[:, None]
+    return np.take_along_axis(mu, at, 1)[:, 0], np.take_along_axis(b, at, 1)[:, 0]
 
 
 __all__ = ["ALARM_FALSE_RATE", "DEFAULT_LEVEL", "LEVELS", "Bounds", "Calibration", "bounds",
