@@ -53,7 +53,10 @@ def disturbed_suite(n: int = 50, seed: int = 2024) -> list[Scenario]:
 
 
 SUITES = {"paper": lambda: [PAPER_CASE, NOMINAL_CASE], "disturbed-50": disturbed_suite,
-          "disturbed-10": lambda: disturbed_suite(10)}
+          "disturbed-10": lambda: disturbed_suite(10),
+          # the suite each press of the variant suite runs: the paper's two cases and four
+          # disturbed ones (another seed than disturbed-50's)
+          "press-6": lambda: [PAPER_CASE, NOMINAL_CASE, *disturbed_suite(4, seed=2026)]}
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="a production run: nominal parts one after the other from dies "
                        "preheated below their steady temperature, the dies carried from part "
                        "to part (each controller its own die history)")
+    parser.add_argument("--press", nargs="+", metavar="NAME",
+                        help="run the suite on these presses of the variant suite "
+                             "(sim_plant.variation.VARIANTS; 'all' for every one), each judged "
+                             "on its own plant, the oracle searching on it")
     parser.add_argument("--cycles", type=_positive_int, metavar="N",
                         help="production run: the number of parts (default: the run's)")
     parser.add_argument("--controllers", nargs="+", choices=CONTROLLERS,
@@ -123,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
     loop = ClosedLoop(predictor, MPCSettings(spec=spec, optimizer=args.optimizer), plant)
     if args.scenario:
         return _run_production(args, loop, controllers, predictor)
+    if args.press:
+        return _run_presses(args, loop, controllers, predictor)
     if args.suite:
         scenarios = SUITES[args.suite]()
     else:
@@ -168,6 +174,89 @@ def run(args: argparse.Namespace) -> int:
               f"{report['oracle_feasible']} scenarios where the oracle can; mean total wait "
               f"{report.get('mpc_vs_oracle_mean_total_wait', float('nan')):.3f} x the oracle's")
     return 0
+
+
+def _run_presses(args: argparse.Namespace, loop: Any, controllers: list[str],
+                 predictor: Any) -> int:
+    """The suite (default press-6) on each named press, totals inside / outside the ranges."""
+    from deepforge_ros.control.closed_loop import SUITES, run_press_suite, save_report
+    from deepforge_ros.parallel import ClusterError, cluster
+    from deepforge_ros.provenance import provenance
+    from sim_plant.variation import VARIANTS
+
+    names = list(VARIANTS) if args.press == ["all"] else list(args.press)
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        print(f"deepforge closed-loop: unknown press(es) {', '.join(unknown)}; known: "
+              f"{', '.join(VARIANTS)}", file=sys.stderr)
+        return 2
+    scenarios = SUITES[args.suite or "press-6"]()
+    started = provenance(
+        model_id=predictor.model_id if predictor is not None else None,
+        dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
+                        if predictor is not None else None),
+        command="deepforge closed-loop " + " ".join(sys.argv[2:]))
+
+    def done(name: str, block: dict[str, Any]) -> None:
+        met = ", ".join(f"{c} {b['spec_met']}/{len(scenarios)}"
+                        for c, b in block["controllers"].items())
+        print(f"  {name}: {met}", file=sys.stderr, flush=True)
+        if args.output:  # a long suite keeps what it has
+            save_report({"partial": True, "provenance": started, **partial}, args.output)
+
+    partial: dict[str, Any] = {"presses": {}}
+    try:
+        with cluster(args.workers, args.scheduler) as client:
+            def keep(name: str, block: dict[str, Any]) -> None:
+                partial["presses"][name] = block
+                done(name, block)
+
+            report = run_press_suite(predictor, loop.settings,
+                                     {n: VARIANTS[n] for n in names}, scenarios, controllers,
+                                     client=client, on_press=keep)
+    except ClusterError as error:
+        print(f"deepforge closed-loop: {error}", file=sys.stderr)
+        return 2
+    report["provenance"] = started
+    if args.output:
+        save_report(report, args.output)
+    if args.json:
+        print(json.dumps(report, indent=1, default=str))
+    else:
+        print(format_presses(report))
+    return 0
+
+
+def format_presses(report: dict[str, Any]) -> str:
+    """The press suite as text: one line per press, then the totals."""
+    lines = [f"{'press':<30} {'in/out':<7} " + " ".join(f"{c:>10}" for c in
+                                                     report["controllers"])
+             + "  bound covers  alarms"]
+    for name, block in report["presses"].items():
+        from deepforge_ros.control.closed_loop import press_totals
+
+        totals = press_totals([block])
+        sensor = totals["sensor"]
+        lines.append(
+            f"{name:<30} {'out' if block['outside_training'] else 'in':<7} "
+            + " ".join(f"{block['controllers'][c]['spec_met']:>7}/{block['scenarios']:<2}"
+                       for c in report["controllers"])
+            + f"  {sensor['bound_covers_true_grain_a']:>12.2f}  {sensor['alarm_rate']:>6.2f}")
+    for part, t in report["totals"].items():
+        if not t["presses"]:
+            continue
+        ctl = ", ".join(f"{c} {v['spec_met']}/{v['runs']}" for c, v in t["controllers"].items())
+        line = f"{part} ({t['presses']} presses): {ctl}"
+        if "oracle_feasible" in t:
+            line += (f"; mpc met {t['mpc_met_where_oracle_can']} of {t['oracle_feasible']} "
+                     f"where the oracle can, mean wait {t['mpc_vs_oracle_mean_total_wait']:.2f}"
+                     "x the oracle's")
+        s = t["sensor"]
+        line += (f"; bound (level {s['bound_level']}) covers the true grain A in "
+                 f"{s['bound_covers_true_grain_a']:.2f} of {s['runs']} runs, alarm in "
+                 f"{s['alarm_rate']:.2f}")
+        lines.append(line)
+    return "\n".join(lines)
 
 
 def _run_production(args: argparse.Namespace, loop: Any, controllers: list[str],

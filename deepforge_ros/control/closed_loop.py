@@ -57,6 +57,7 @@ from sim_plant.scenarios import (  # noqa: F401  (the suites' names, re-exported
     Scenario,
     disturbed_suite,
 )
+from sim_plant.variation import PlantVariation
 
 CONTROLLERS = ("mpc", "open-loop", "oracle")
 NOMINAL_WAIT_S = 10.0
@@ -94,6 +95,7 @@ class ScenarioResult:
     contours_c: list[npt.NDArray[np.float64] | None] = field(default_factory=list, repr=False)
     die_thermocouple_c: list[float] = field(default_factory=list)  # s0..s3 (C)
     dies: Any = field(default=None, repr=False)  # the dies when the part leaves the press
+    sensor: dict[str, Any] | None = None  # ``sensor_view``: the soft sensor's bound and alarm
 
     @property
     def total_wait_s(self) -> float:
@@ -112,13 +114,63 @@ class ScenarioResult:
             "fallbacks": sum(d.fallback for d in self.decisions),
             "contour_mae_k": self.contour_errors_k, "wall_s": self.wall_s,
             "die_thermocouple_c": self.die_thermocouple_c,
+            "sensor": self.sensor,
         }
 
 
-def _camera(scenario: Scenario) -> Any:
+def sensor_view(predictor: Any, scenario: Scenario, contours: list[Any],
+                waits: list[float]) -> dict[str, Any] | None:
+    """What a soft sensor with uncertainty says of a finished part, as the graph computes it.
+
+    The estimator's rules (``graph.estimator``): y_k is estimated when s_(k-1) is valid, and
+    each measured s_k (k = 1, 2: s3 comes after the last decision) is checked against the
+    prediction made with y_k. Returns None for a sensor without uncertainty.
+
+    Returns:
+        ``grain_a_estimate_um`` / ``grain_a_upper_um`` (the largest grain size in field A as
+        estimated with y3 and its calibrated bound; None if y3 was not estimated),
+        ``level``, ``consistency`` and ``thresholds`` per check, and ``alarm``.
+    """
+    if not getattr(predictor, "has_uncertainty", False):
+        return None
+    from deepforge_ros.model.inference import decision_inputs
+    from sim_plant.process import Strategy
+
+    rows = Strategy(scenario.oven_temperature_c, scenario.transport_time_s,
+                    scenario.upsetting_times_s, tuple(waits)).rows()  # type: ignore[arg-type]
+    view: dict[str, Any] = {"grain_a_estimate_um": None, "grain_a_upper_um": None,
+                            "level": getattr(predictor, "level", None), "consistency": [],
+                            "thresholds": [], "alarm": False}
+    for k in range(1, layout.N_STROKES + 1):
+        if k > len(contours) or contours[k - 1] is None:
+            break
+        c, r = decision_inputs(k, contours[:k], rows)
+        estimate = predictor.estimate(c[None], r[None])
+        if k < len(contours) and contours[k] is not None:
+            statistic = predictor.consistency(contours[k], estimate)
+            threshold = predictor.alarm_threshold(k)
+            view["consistency"].append(statistic)
+            view["thresholds"].append(threshold)
+            view["alarm"] = view["alarm"] or bool(statistic > threshold)
+        if k == layout.N_STROKES and estimate.bounds is not None:
+            mask = predictor.calibration.field_a_mask
+            view["grain_a_estimate_um"] = float(
+                estimate.states[0, layout.GRAIN_SIZE][mask].max())
+            view["grain_a_upper_um"] = float(estimate.bounds.grain_a_upper_um[0])
+    return view
+
+
+def _camera(scenario: Scenario, press: PlantVariation | None = None) -> Any:
+    """The scenario's camera: its noise, and the press's true and assumed emissivities."""
     from sim_plant.camera import CameraSettings, IRCamera
 
-    return IRCamera(CameraSettings(noise_sigma_k=scenario.ir_noise_k), seed=scenario.seed)
+    settings = CameraSettings(noise_sigma_k=scenario.ir_noise_k)
+    if press is not None:
+        settings = CameraSettings(noise_sigma_k=scenario.ir_noise_k,
+                                  surface_emissivity=press.surface_emissivity,
+                                  emissivity_error=press.camera_emissivity
+                                  - press.surface_emissivity)
+    return IRCamera(settings, seed=scenario.seed)
 
 
 def measure_contour(camera: Any, plant: Any, state: Any,
@@ -147,12 +199,26 @@ class ClosedLoop:
         plant: the FE plant (default: ``Plant()``).
         client: a ``dask.distributed.Client``: the oracle's first-level branches run on its
             cluster (default: in this process).
+        press: a press other than the nominal plant (``sim_plant.variation``): the plant, its
+            dies at oven exit and the camera's emissivities are the press's (``plant`` must
+            then be None).
     """
 
     def __init__(self, predictor: Predictor | None, mpc_settings: MPCSettings,
-                 plant: Any = None, client: Any = None) -> None:
+                 plant: Any = None, client: Any = None,
+                 press: PlantVariation | None = None) -> None:
         from sim_plant.process import Plant
 
+        self.press = press
+        self.default_dies: Any = None
+        if press is not None:
+            if plant is not None:
+                raise ValueError("give a plant or a press, not both")
+            from sim_plant.dataset import press_plant
+            from sim_plant.material import DEFAULT_MATERIAL
+            from sim_plant.process import PlantSettings
+
+            plant, self.default_dies = press_plant(press, PlantSettings(), DEFAULT_MATERIAL)
         self.plant = plant or Plant()
         self.predictor = predictor
         self.settings = mpc_settings
@@ -170,14 +236,15 @@ class ClosedLoop:
             oracle_waits: for ``oracle``, its plan from the first free decision when it was
                 searched already (``oracle_choose``); default: searched here.
             dies: the die state when the billet leaves the oven (``sim_plant.dies.DieState``,
-                not changed); None: the dies in steady production.
+                not changed); None: the dies in steady production (a press's: its own).
         """
         if controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
         clock = time.perf_counter()
         plant = self.plant
-        camera = _camera(scenario)
-        state = plant.start(scenario.oven_temperature_c, scenario.transport_time_s, dies)
+        camera = _camera(scenario, self.press)
+        state = plant.start(scenario.oven_temperature_c, scenario.transport_time_s,
+                            dies if dies is not None else self.default_dies)
         contours: list[npt.NDArray[np.float64] | None] = [measure_contour(camera, plant, state)]
         errors = [_mae(contours[0], state.observed_contours_c[0])]
         waits: list[float] = []
@@ -216,6 +283,8 @@ class ClosedLoop:
                 contours.append(measure_contour(camera, plant, state))
                 errors.append(_mae(contours[-1], state.observed_contours_c[-1]))
         final = state.states[-1][layout.GRAIN_SIZE]
+        sensor = (sensor_view(self.predictor, scenario, contours, waits)
+                  if self.predictor is not None else None)
         return ScenarioResult(
             scenario=scenario, controller=controller, waits_s=waits, decisions=decisions,
             spec_met=self.spec.met(final), violating_nodes=self.spec.violations(final),
@@ -223,7 +292,7 @@ class ClosedLoop:
             predicted_max_grain_a_um=predicted_max, final_grain_um=np.asarray(final),
             contour_errors_k=errors, wall_s=time.perf_counter() - clock, contours_c=contours,
             die_thermocouple_c=[float(t) for t in state.die_thermocouple_c],
-            dies=None if state.dies is None else state.dies.copy())
+            dies=None if state.dies is None else state.dies.copy(), sensor=sensor)
 
     # ------------------------------------------------------------------ oracle
     def oracle_plan(self, state: Any, scenario: Scenario, waits_done: list[float]) -> list[float]:
@@ -259,7 +328,8 @@ class ClosedLoop:
         up to that decision.
         """
         plant = self.plant
-        state = plant.start(scenario.oven_temperature_c, scenario.transport_time_s)
+        state = plant.start(scenario.oven_temperature_c, scenario.transport_time_s,
+                            self.default_dies)
         k = 1
         if scenario.forced_first_wait_s is not None:
             plant.stroke(state, scenario.upsetting_times_s[0])
@@ -325,6 +395,7 @@ class LoopRecipe:
     mpc_settings: MPCSettings
     plant_settings: Any
     material: Any
+    press: PlantVariation | None = None
 
     @classmethod
     def of(cls, loop: ClosedLoop) -> LoopRecipe:
@@ -333,9 +404,9 @@ class LoopRecipe:
         checkpoint = getattr(getattr(predictor, "checkpoint", None), "path", None)
         if checkpoint is not None:  # a SoftSensor: rebuilt from its file
             return cls(str(checkpoint), getattr(predictor, "num_threads", 1), None,
-                       loop.settings, loop.plant.settings, loop.plant.material)
+                       loop.settings, loop.plant.settings, loop.plant.material, loop.press)
         return cls(None, None, predictor, loop.settings, loop.plant.settings,
-                   loop.plant.material)
+                   loop.plant.material, loop.press)
 
     def build(self) -> ClosedLoop:
         """Rebuild the loop on a worker (the soft sensor loaded from its checkpoint)."""
@@ -346,6 +417,8 @@ class LoopRecipe:
             from deepforge_ros.model.inference import SoftSensor
 
             predictor = SoftSensor.load(self.checkpoint, num_threads=self.num_threads)
+        if self.press is not None:
+            return ClosedLoop(predictor, self.mpc_settings, press=self.press)
         return ClosedLoop(predictor, self.mpc_settings, Plant(self.plant_settings, self.material))
 
 
@@ -468,6 +541,84 @@ def _run_distributed(loop: ClosedLoop, scenarios: list[Scenario], controllers: l
     for task in final:
         results[done[task.key].controller].append(done[task.key])
     return results
+
+
+def run_press_suite(predictor: Predictor | None, mpc_settings: MPCSettings,
+                    presses: dict[str, PlantVariation], scenarios: list[Scenario],
+                    controllers: list[str], client: Any = None, progress: bool = False,
+                    on_press: Callable[[str, dict[str, Any]], None] | None = None
+                    ) -> dict[str, Any]:
+    """A scenario suite on each of several presses, each judged on its own plant.
+
+    The oracle searches on the press's plant; the soft sensor is the same for all. Per press
+    the suite's report (``run_suite``), and totals over the presses inside and outside the
+    training ranges (``press_totals``). ``on_press`` gets each press's report when done.
+    """
+    from sim_plant.variation import outside_training
+
+    report: dict[str, Any] = {"scenarios": [asdict(s) for s in scenarios],
+                              "controllers": list(controllers), "presses": {}}
+    for name, press in presses.items():
+        loop = ClosedLoop(predictor, mpc_settings, press=press)
+        block = run_suite(loop, scenarios, controllers, client=client, progress=progress)
+        block.pop("_results", None)
+        block = {"press": asdict(press), "outside_training": outside_training(press), **block}
+        report["presses"][name] = block
+        if on_press is not None:
+            on_press(name, block)
+    report["totals"] = {
+        "all": press_totals(report["presses"].values()),
+        "inside_training": press_totals(b for b in report["presses"].values()
+                                        if not b["outside_training"]),
+        "outside_training": press_totals(b for b in report["presses"].values()
+                                         if b["outside_training"]),
+    }
+    return report
+
+
+def press_totals(blocks: Any) -> dict[str, Any]:
+    """Totals over press reports.
+
+    Spec met per controller, the MPC against the oracle, and the soft sensor's bound coverage
+    and alarm rate over every run that has them.
+    """
+    blocks = list(blocks)
+    out: dict[str, Any] = {"presses": len(blocks), "controllers": {}}
+    rows: dict[str, list[list[dict[str, Any]]]] = {}
+    for block in blocks:
+        for controller, data in block["controllers"].items():
+            rows.setdefault(controller, []).append(data["results"])
+    for controller, per_press in rows.items():
+        flat = [r for results in per_press for r in results]
+        out["controllers"][controller] = {
+            "runs": len(flat), "spec_met": sum(r["spec_met"] for r in flat),
+            "mean_total_wait_s": float(np.mean([r["total_wait_s"] for r in flat]))
+            if flat else math.nan}
+    if "mpc" in rows and "oracle" in rows:
+        pairs = [(m, o) for mp, op in zip(rows["mpc"], rows["oracle"], strict=True)
+                 for m, o in zip(mp, op, strict=True) if o["spec_met"]]
+        both = [(m, o) for m, o in pairs if m["spec_met"]]
+        out["oracle_feasible"] = len(pairs)
+        out["mpc_met_where_oracle_can"] = len(both)
+        out["mpc_met_rate_where_oracle_can"] = len(both) / len(pairs) if pairs else math.nan
+        out["mpc_vs_oracle_mean_total_wait"] = (
+            float(np.mean([m["total_wait_s"] for m, _ in both])
+                  / np.mean([o["total_wait_s"] for _, o in both])) if both else math.nan)
+    views = [(r["max_grain_a_um"], r["sensor"]) for per_press in rows.values()
+             for results in per_press for r in results if r.get("sensor")]
+    bounded = [(true, v) for true, v in views if v["grain_a_upper_um"] is not None]
+    out["sensor"] = {
+        "runs": len(views),
+        "bound_level": bounded[0][1]["level"] if bounded else None,
+        "bound_covers_true_grain_a": (float(np.mean([true <= v["grain_a_upper_um"]
+                                                     for true, v in bounded]))
+                                      if bounded else math.nan),
+        "estimate_minus_true_grain_a_um": (float(np.mean([v["grain_a_estimate_um"] - true
+                                                          for true, v in bounded]))
+                                           if bounded else math.nan),
+        "alarm_rate": float(np.mean([v["alarm"] for _, v in views])) if views else math.nan,
+    }
+    return out
 
 
 @dataclass
