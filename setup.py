@@ -51,7 +51,7 @@ setup(
         include=["deepforge_ros", "deepforge_ros.*", "sim_plant", "sim_plant.*"]
     ),
     package_data={PACKAGE: ["config/*.yaml", "config/*.xml", "config/*.json", "models/*.pt",
-                            "models/*.md"],
+                            "models/*.onnx", "models/*.md"],
                   "sim_plant": ["data/*.npz"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -1,12 +1,15 @@
-"""Soft-sensor speed: batch-1 latency and batch-1728 throughput of ``SoftSensor.predict``, beside
-the FE plant's time for the same prediction, and training seconds per epoch at 6000 samples.
+"""Soft-sensor speed: batch-1 latency and batch-1728 throughput of ``SoftSensor.predict`` and
+``SoftSensor.estimate`` (the prediction with its bounds and next contour), beside the FE
+plant's time for the same prediction, and training seconds per epoch at 6000 samples.
 Writes benchmarks/results/soft_sensor.json.
 
-``predict`` runs the frozen numpy copy of the network (``deepforge_ros.model.frozen``); the
-torch path it replaced (validate, normalize, ``DeepForgeNet`` under ``torch.inference_mode`` on
-one thread, denormalize) is timed in the same run as ``torch_reference``, with the parts of
-both. ``--compare-dataset NPZ`` adds the largest difference between the two over every sample
-of a dataset (physical units and % of the channel's range).
+Three paths are timed side by side in one process: the checkpoint's ONNX sidecar on
+onnxruntime (one thread, ``deepforge_ros.model.onnx_runtime``: what the graph uses), the frozen
+numpy copy of the network (``deepforge_ros.model.frozen``: the MPC's factorized rollouts, and
+the fallback) and torch eager (validate, normalize, ``DeepForgeNet`` under
+``torch.inference_mode`` on one thread, denormalize) as ``torch_reference``, with the parts of
+the numpy and torch paths. ``--compare-dataset NPZ`` adds the largest difference of numpy and
+ONNX to torch over every sample of a dataset (physical units and % of the channel's range).
 
 Run: `source env.sh && python -m benchmarks.bench_soft_sensor [--checkpoint PT]
 [--compare-dataset NPZ] [--dataset NPZ --train-epochs 3]`. Without a checkpoint (none trained
@@ -46,7 +49,8 @@ from sim_plant.dataset import Dataset, load
 from sim_plant.process import Plant, Strategy
 
 RESULTS = Path(__file__).with_name("results") / "soft_sensor.json"
-TARGET_BATCH1_MS = 0.5  # issue target, this CPU
+TARGET_BATCH1_MS = 0.5  # point prediction, issue target, this CPU
+TARGET_ESTIMATE_MS = 1.0  # prediction with its uncertainty, issue target, this CPU
 MPC_GRID_BATCH = 1728  # 12^3 wait-time combinations (multiples of 5 s)
 PAPER_MS_PER_STROKE = 4.0  # DeepForge in the paper (i9-10900K)
 
@@ -90,8 +94,15 @@ def torch_reference(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray) 
 
 
 def latency(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray,
-            n: int) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+            n: int, numpy_sensor: SoftSensor) -> dict[str, Any]:
+    out: dict[str, Any] = {"backend": sensor.backend}
+    out["predict_batch1_numpy"] = _stats(_times_ms(
+        lambda: numpy_sensor.predict(contours, rows), n, 200))
+    if sensor.has_uncertainty:
+        out["estimate_batch1"] = _stats(_times_ms(lambda: sensor.estimate(contours, rows), n,
+                                                  200))
+        out["estimate_batch1_numpy"] = _stats(_times_ms(
+            lambda: numpy_sensor.estimate(contours, rows), n, 200))
     with threadpool_limits(2, user_api="blas"):  # a caller with its own setting: predict
         out["predict_batch1_caller_2_threads"] = _stats(  # switches to 1 and back
             _times_ms(lambda: sensor.predict(contours, rows), n, 200))
@@ -131,11 +142,14 @@ def latency(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray,
 
 
 def throughput(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray,
-               reps: int) -> dict[str, Any]:
+               reps: int, numpy_sensor: SoftSensor) -> dict[str, Any]:
     batch_c = np.repeat(contours[None], MPC_GRID_BATCH, axis=0)
     batch_r = np.repeat(rows[None], MPC_GRID_BATCH, axis=0)
     batch_r[:, 2, 1] = np.linspace(5.0, 60.0, MPC_GRID_BATCH)  # candidate waits
-    out: dict[str, Any] = {"batch": MPC_GRID_BATCH}
+    out: dict[str, Any] = {"batch": MPC_GRID_BATCH, "backend": sensor.backend}
+    ms = _times_ms(lambda: numpy_sensor.predict(batch_c, batch_r), reps, 3)
+    out["numpy_threads_1"] = {**_stats(ms),
+                              "samples_per_s": MPC_GRID_BATCH / (np.median(ms) / 1e3)}
     for threads in (1, 2):
         sensor.num_threads = threads
         ms = _times_ms(lambda: sensor.predict(batch_c, batch_r), reps, 3)
@@ -150,7 +164,8 @@ def throughput(sensor: SoftSensor, contours: np.ndarray, rows: np.ndarray,
 
 
 def frozen_vs_torch(sensor: SoftSensor, dataset_path: str) -> dict[str, Any]:
-    """Largest |frozen - torch| over every (cycle, k) sample of a dataset, per channel."""
+    """Largest |prediction - torch| over every (cycle, k) sample of a dataset, per channel
+    (the sensor's backend: ONNX or numpy)."""
     from deepforge_ros.model.data import make_samples, select_contours, strategy_rows
 
     dataset = load(dataset_path)
@@ -165,7 +180,7 @@ def frozen_vs_torch(sensor: SoftSensor, dataset_path: str) -> dict[str, Any]:
         diff = np.abs(sensor.predict(c, r) - torch_reference(sensor, c, r))
         worst = np.maximum(worst, diff.max(axis=(0, 2, 3)))
     _, scale = sensor.normalization.lo_and_scale("output")
-    return {"dataset": dataset_path, "samples": len(samples),
+    return {"dataset": dataset_path, "samples": len(samples), "backend": sensor.backend,
             "max_abs_diff": dict(zip(layout.CHANNELS, worst.tolist(), strict=True)),
             "max_abs_diff_pct_of_range": dict(zip(
                 layout.CHANNELS, (100.0 * worst / scale).tolist(), strict=True))}
@@ -228,6 +243,7 @@ def main() -> None:
     args = parser.parse_args()
     threads = torch.get_num_threads()
     sensor, source = _sensor(args.checkpoint)
+    numpy_sensor = SoftSensor(sensor.checkpoint, backend="numpy")
     strategy = Strategy(1200.0, 10.0, (0.1, 0.1, 0.1), (10.0, 10.0, 10.0))
     plant, contours_c = plant_time(strategy, args.plant_reps)
     contours, rows = decision_inputs(3, contours_c, strategy.rows())
@@ -235,9 +251,9 @@ def main() -> None:
         "machine": describe(uses_model=bool(sensor.model_id), checkpoint=args.checkpoint),
         "checkpoint": source, "model_id": sensor.model_id or None,
         "parameters": parameter_count(sensor.network),
-        "target_batch1_ms": TARGET_BATCH1_MS,
-        "latency": latency(sensor, contours, rows, args.calls),
-        "throughput": throughput(sensor, contours, rows, reps=20),
+        "target_batch1_ms": TARGET_BATCH1_MS, "target_estimate_ms": TARGET_ESTIMATE_MS,
+        "latency": latency(sensor, contours, rows, args.calls, numpy_sensor),
+        "throughput": throughput(sensor, contours, rows, 20, numpy_sensor),
         "plant": plant,
     }
     if args.checkpoint or source != "untrained (none yet)":
@@ -250,10 +266,22 @@ def main() -> None:
         "plant_cycle_s_vs_grid_batch_s": plant["cycle_median_s"] / (
             record["throughput"]["threads_1"]["median_ms"] / 1e3),
     }
+    lat = record["latency"]
     record["ratios"]["torch_reference_vs_predict_batch1"] = (
-        record["latency"]["torch_reference"]["predict_batch1"]["median_ms"] / median_ms)
+        lat["torch_reference"]["predict_batch1"]["median_ms"] / median_ms)
+    record["ratios"]["numpy_vs_predict_batch1"] = (
+        lat["predict_batch1_numpy"]["median_ms"] / median_ms)
+    record["ratios"]["numpy_vs_backend_batch1728"] = (
+        record["throughput"]["numpy_threads_1"]["median_ms"]
+        / record["throughput"]["threads_1"]["median_ms"])
+    if "estimate_batch1" in lat:
+        record["ratios"]["estimate_batch1_vs_target"] = (
+            lat["estimate_batch1"]["median_ms"] / TARGET_ESTIMATE_MS)
+        record["ratios"]["estimate_numpy_vs_backend_batch1"] = (
+            lat["estimate_batch1_numpy"]["median_ms"] / lat["estimate_batch1"]["median_ms"])
     if args.compare_dataset:
-        record["frozen_vs_torch"] = frozen_vs_torch(sensor, args.compare_dataset)
+        record["frozen_vs_torch"] = frozen_vs_torch(numpy_sensor, args.compare_dataset)
+        record["backend_vs_torch"] = frozen_vs_torch(sensor, args.compare_dataset)
     if args.dataset:
         record["training"] = training_speed(args.dataset, args.train_epochs)
     torch.set_num_threads(threads)

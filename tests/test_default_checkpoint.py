@@ -62,9 +62,21 @@ def test_default_checkpoint_loads_and_its_id_matches_its_content() -> None:
     checkpoint = load_checkpoint(default_checkpoint_path())
     assert checkpoint.model_id == compute_model_id(checkpoint.network.state_dict(),
                                                    checkpoint.normalization,
-                                                   checkpoint.network.config)
+                                                   checkpoint.network.config,
+                                                   checkpoint.calibration)
     assert default_checkpoint_path().stat().st_size <= 15 * 1024 * 1024
     assert checkpoint.dataset["n_cycles"] >= 2000
+
+
+def test_the_shipped_model_knows_its_uncertainty_and_runs_on_its_onnx_sidecar(
+        sensor: SoftSensor) -> None:
+    """Trained across presses, calibrated, and its ONNX sidecar exported from these weights
+    (a stale sidecar would make the default sensor fall back to numpy)."""
+    assert sensor.has_uncertainty and sensor.calibration is not None
+    assert sensor.backend == "onnx", sensor.backend_note
+    assert sensor.calibration.n_cycles >= 150
+    assert np.all(np.isfinite(sensor.calibration.field_a))
+    assert np.all(np.isfinite(sensor.calibration.alarm_threshold))
 
 
 @pytest.mark.parametrize("channel", list(PAPER_TARGET_PCT))

@@ -257,3 +257,60 @@ def test_decider_falls_back_on_a_lost_first_contour(sensor: SoftSensor) -> None:
                                        np.zeros(32, np.float32), False, "no IR frame"))
     assert cmd.fallback and cmd.wait_time_s == MPCSettings().fallback_wait_s
     assert "missing" in cmd.detail
+
+
+def _run_estimator(sensor: SoftSensor, frames: list[np.ndarray]
+                   ) -> tuple[Estimator, list[Contour], list]:
+    """One 10/10/10 cycle through the estimator, each frame just before its stroke start."""
+    est = Estimator(sensor)
+    events = cycle_events((10.0, 10.0, 10.0))
+    contours, fields = [], []
+    for i, event in enumerate(events):
+        if event.phase == Phase.STROKE_START:
+            est.on_frame(Frame(event.stamp_ns - S // 20, frames[event.stroke_index - 1]),
+                         now=float(i))
+        got_contours, got_fields = est.on_event(event, now=float(i))
+        contours += got_contours
+        fields += got_fields
+    return est, contours, fields
+
+
+def test_estimator_bounds_and_mismatch_checks_are_the_library_ones(sensor: SoftSensor) -> None:
+    """The fields carry SoftSensor.estimate's bound, and each measured contour s_k is checked
+    against the prediction made with y_k exactly as the library computes it."""
+    from tests.frames import cycle_frames
+
+    est, contours, fields = _run_estimator(sensor, cycle_frames(seed=5))
+    assert [c.contour_index for c in contours] == [0, 1, 2] and len(fields) == 3
+    rows = est.tracker.cycles[WP].strategy_rows()
+    measured = [c.temperature_c for c in contours]
+    checks = []
+    for k in (1, 2, 3):
+        c, r = decision_inputs(k, measured[:k], rows)
+        estimate = sensor.estimate(c[None], r[None])
+        u = fields[k - 1].uncertainty
+        assert u is not None and estimate.bounds is not None
+        np.testing.assert_array_equal(fields[k - 1].data, estimate.states[0])
+        np.testing.assert_array_equal(u.half_width, estimate.bounds.half_width[0])
+        assert u.grain_a_upper_um == float(estimate.bounds.grain_a_upper_um[0])
+        assert u.coverage == sensor.level
+        if k < 3:
+            checks.append(sensor.consistency(measured[k], estimate))
+        # y_k carries the newest check, of s_(k-1) against the prediction made with y_(k-1)
+        expected = checks[k - 2] if k >= 2 else math.nan
+        assert u.consistency == expected or (math.isnan(expected) and math.isnan(u.consistency))
+    assert not fields[-1].uncertainty.mismatch_alarm  # the nominal press
+
+
+def test_a_camera_set_to_the_wrong_emissivity_raises_the_mismatch_alarm(
+        sensor: SoftSensor) -> None:
+    """A scale-free part (emissivity 0.62) seen by a camera set to 0.85 reads some 40 K cold:
+    the checks of s1 and s2 see it, the fields say so and the estimator warns."""
+    from sim_plant.variation import VARIANTS
+    from tests.frames import cycle_frames
+
+    frames = cycle_frames(press=VARIANTS["emissivity-0.62-camera-0.85"], seed=5)
+    est, _, fields = _run_estimator(sensor, frames)
+    assert fields[-1].uncertainty is not None and fields[-1].uncertainty.mismatch_alarm
+    assert est.counts["mismatch_alarms"] >= 1
+    assert any("mismatch alarm" in w for w in est.drain_warnings())

@@ -100,6 +100,12 @@ class CycleReport:
         if final_pred is not None:
             out["predicted_max_grain_a_um"] = float(final_pred.data[layout.GRAIN_SIZE][
                 spec.mask].max())
+            u = final_pred.uncertainty
+            if u is not None:  # a soft sensor that knows its uncertainty
+                out["predicted_grain_a_upper_um"] = float(u.grain_a_upper_um)
+                out["bound_coverage"] = float(u.coverage)
+        checks = [f.uncertainty for f in self.predicted.values() if f.uncertainty is not None]
+        out["mismatch_alarm"] = any(u.mismatch_alarm for u in checks) if checks else None
         errors = {}
         for k, pred in sorted(self.predicted.items()):
             truth = self.truth.get(k)
@@ -246,8 +252,8 @@ def format_summary(summary: dict[str, Any]) -> str:
                      f"in spec; command latency {_fmt_stats(press['latency_ms'])}")
         width = max([9, *(len(c["workpiece_id"]) for c in press["cycles"])])
         lines.append(f"  {'workpiece':<{width}} waits applied (s)   commanded (s)      "
-                     "grain A: MPC pred / soft sensor / true (um)  spec  latency (ms)"
-                     "    die TC s0..s3 (C)")
+                     "grain A: MPC pred / soft sensor (bound) / true (um)  spec  alarm  "
+                     "latency (ms)    die TC s0..s3 (C)")
         for c in press["cycles"]:
             applied = "/".join(_fmt(w) for w in c["waits_applied_s"])
             commanded = "/".join(_fmt(w) for w in c["waits_commanded_s"])
@@ -255,9 +261,11 @@ def format_summary(summary: dict[str, Any]) -> str:
                        None)  # the last decision's prediction of the final field
             lines.append(
                 f"  {c['workpiece_id']:<{width}} {applied:<19} {commanded:<18} "
-                f"{_fmt(mpc, 1):>6} / {_fmt(c.get('predicted_max_grain_a_um'), 1):>6} / "
+                f"{_fmt(mpc, 1):>6} / {_fmt(c.get('predicted_max_grain_a_um'), 1):>6} "
+                f"({_fmt(c.get('predicted_grain_a_upper_um'), 1):>5}) / "
                 f"{_fmt(c.get('true_max_grain_a_um'), 1):>6}              "
                 f"{'met ' if c.get('spec_met') else 'MISS'}  "
+                f"{ {True: 'YES', False: 'no', None: '-'}[c.get('mismatch_alarm')]:<5}  "
                 f"{'/'.join(_fmt(v, 0) for v in c['latency_ms']):<15} "
                 f"{'/'.join(_fmt(v, 0) for v in c.get('die_thermocouple_c', [])) or '-'}")
             if c["fallbacks"]:

@@ -279,8 +279,19 @@ def write_history(output: Path | str, history: list[dict[str, float]],
 
     fig, ax = plt.subplots(figsize=(7, 4))
     epochs = [h["epoch"] for h in history]
-    ax.semilogy(epochs, [h["train_loss"] for h in history], label="train (augmented)")
-    ax.semilogy(epochs, [h["val_loss"] for h in history], label="validation")
+    train_loss = [h["train_loss"] for h in history]
+    if min(train_loss) > 0:
+        ax.semilogy(epochs, train_loss, label="train (augmented)")
+    else:
+        # With the uncertainty heads the training loss adds a negative log-likelihood (it
+        # goes below 0): it gets its own linear axis; validation stays the fields' MAE.
+        ax.set_yscale("log")
+        twin = ax.twinx()
+        twin.plot(epochs, train_loss, color="C0", alpha=0.6,
+                  label="train (augmented): MAE + contour MAE + Laplace NLL")
+        twin.set_ylabel("training loss (right)")
+        twin.legend(loc="upper center", fontsize=8)
+    ax.semilogy(epochs, [h["val_loss"] for h in history], color="C1", label="validation")
     best = min(history, key=lambda h: h["val_loss"])
     ax.axvline(best["epoch"], color="grey", linestyle=":", label=f"best (epoch {best['epoch']})")
     ax.set_xlabel("epoch")
