@@ -70,6 +70,7 @@ from deepforge_ros.nodes.common import (
     usage,
 )
 from sim_plant.scenarios import PRODUCTION_RUNS, SUITES, Scenario
+from sim_plant.variation import VARIANTS
 
 NS = 1_000_000_000
 SCENARIOS = (*SUITES, *PRODUCTION_RUNS, "custom")
@@ -120,6 +121,9 @@ PARAMS = (
           check=one_of(*DIE_STARTS), read_only=True),
     Param("die_preheat_c", "preheated dies: their uniform temperature, C (< 0: the production "
           "run's, else the die steel's preheat)", -1.0, 600.0, read_only=True),
+    Param("press", "the press simulated: nominal, or a press of the variant suite "
+          f"({', '.join(VARIANTS)}): its plant, its dies in production and its camera's "
+          "emissivities", check=one_of("nominal", *VARIANTS), read_only=True),
     Param("command_public_keys", "Ed25519 public key files of the controller(s) whose signed "
           "commands are applied, comma-separated; empty = commands are not authenticated",
           read_only=True),
@@ -135,9 +139,20 @@ class PlantNode(DeepForgeNode):
 
     def __init__(self) -> None:
         super().__init__(topics.PLANT_NODE, PARAMS)
-        from sim_plant.process import Plant
+        from sim_plant.dataset import press_plant
+        from sim_plant.material import DEFAULT_MATERIAL
+        from sim_plant.process import Plant, PlantSettings
 
-        self.plant = Plant()
+        name = str(self.param("press"))
+        self.press_variant = None if name == "nominal" else VARIANTS[name]
+        self.press_dies: Any = None
+        if self.press_variant is None:
+            self.plant = Plant()
+        else:
+            self.plant, self.press_dies = press_plant(self.press_variant, PlantSettings(),
+                                                      DEFAULT_MATERIAL)
+            self.get_logger().info(f"simulating press {name}: "
+                                   f"{self.press_variant.vector().round(4).tolist()}")
         self.dies = CarriedDies(self.plant, self._first_dies)
         keys = auth.load_public_keys(auth.split_paths(str(self.param("command_public_keys"))))
         self.gate = CommandGate(self._limits(self.values()),
@@ -223,6 +238,8 @@ class PlantNode(DeepForgeNode):
         if start == "scenario":
             start = "preheated" if run is not None else "production"
         if start == "production":
+            if self.press_dies is not None:  # a press of the variant suite: its own state
+                return self.press_dies.copy()
             return self.plant.production_dies()
         preheat = float(self.param("die_preheat_c"))
         if preheat < 0.0:
@@ -335,8 +352,15 @@ class PlantNode(DeepForgeNode):
         from sim_plant.camera import CameraSettings, IRCamera
 
         self.get_logger().info(f"{self._workpiece_id(n)}: {scenario.name}")
-        return IRCamera(CameraSettings(noise_sigma_k=float(getattr(scenario, "ir_noise_k", 0.0))),
-                        seed=int(getattr(scenario, "seed", 0)) + n)
+        noise = float(getattr(scenario, "ir_noise_k", 0.0))
+        settings = CameraSettings(noise_sigma_k=noise)
+        if self.press_variant is not None:  # the part's true emissivity, the camera's setting
+            press = self.press_variant
+            settings = CameraSettings(noise_sigma_k=noise,
+                                      surface_emissivity=press.surface_emissivity,
+                                      emissivity_error=press.camera_emissivity
+                                      - press.surface_emissivity)
+        return IRCamera(settings, seed=int(getattr(scenario, "seed", 0)) + n)
 
     # ------------------------------------------------------------------ status
     def _values(self) -> dict[str, Any]:

@@ -14,7 +14,7 @@ import pytest
 
 from deepforge_ros import layout
 from deepforge_ros.commands.run import bag_messages
-from deepforge_ros.control.closed_loop import PAPER_CASE, ClosedLoop
+from deepforge_ros.control.closed_loop import PAPER_CASE, ClosedLoop, ScenarioResult
 from deepforge_ros.control.mpc import MPCSettings
 from deepforge_ros.graph import topics
 from deepforge_ros.io import run_report
@@ -79,15 +79,40 @@ def test_a_lockstep_cycle_gives_three_commands_and_fields_for_each_stroke(
         assert not report.default_waits[k]
 
 
+@pytest.fixture(scope="module")
+def reference() -> ScenarioResult:
+    """The same case at library level (`deepforge closed-loop`)."""
+    return ClosedLoop(SoftSensor.load(), MPCSettings()).run(PAPER_CASE, "mpc")
+
+
 def test_the_graph_takes_the_library_closed_loop_decisions(
-        report: run_report.CycleReport) -> None:
+        report: run_report.CycleReport, reference: ScenarioResult) -> None:
     """Same plant, camera noise stream, model and controller as `deepforge closed-loop`:
     the processes must reproduce its waits and its verdict on the plant."""
-    reference = ClosedLoop(SoftSensor.load(), MPCSettings()).run(PAPER_CASE, "mpc")
     assert [report.applied_waits_s[k] for k in (1, 2, 3)] == reference.waits_s
     truth = report.truth[3].data[layout.GRAIN_SIZE]
     np.testing.assert_allclose(truth, reference.final_grain_um, rtol=1e-5)
     assert MPCSettings().spec.met(truth) == reference.spec_met
+
+
+def test_the_soft_sensor_node_publishes_the_library_bound_and_checks(
+        report: run_report.CycleReport, reference: ScenarioResult) -> None:
+    """The recorded fields carry the bound and the contour checks the library computes for
+    the same part (``closed_loop.sensor_view``: SoftSensor.estimate on the same contours),
+    after a DDS round trip in float32."""
+    view = reference.sensor
+    assert view is not None and view["grain_a_upper_um"] is not None
+    final = report.predicted[3].uncertainty
+    assert final is not None and final.coverage == pytest.approx(view["level"])
+    assert final.grain_a_upper_um == pytest.approx(view["grain_a_upper_um"], rel=1e-6)
+    checks = [report.predicted[k].uncertainty for k in (2, 3)]
+    assert [c.consistency for c in checks if c] == pytest.approx(view["consistency"], rel=1e-5)
+    assert [c.consistency_threshold for c in checks if c] == pytest.approx(view["thresholds"],
+                                                                          rel=1e-6)
+    assert final.mismatch_alarm == view["alarm"]
+    summary = report.summary(MPCSettings().spec)
+    assert summary["predicted_grain_a_upper_um"] == pytest.approx(view["grain_a_upper_um"],
+                                                                  rel=1e-6)
 
 
 def test_the_bag_decodes_with_rosbags_and_counts_match_what_was_published(

@@ -30,6 +30,8 @@
     diagnostics_period_s: 1.0
     die_start: scenario       # first part's dies: scenario | production | preheated
     die_preheat_c: -1.0       # preheated dies, C; < 0 = the production run's / DieSteel.preheat_c
+    press: nominal            # the press simulated: nominal | a press of the variant suite
+                              # (sim_plant.variation.VARIANTS, e.g. grain-growth-2x)
     command_public_keys: ""   # controller public key file(s), comma-separated; "" = unsigned ok
 
 /**/soft_sensor:
