@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export-onnx": ("export_onnx", "a checkpoint's network as ONNX next to it (onnxruntime)"),
     "export-vtu": ("export_vtu", "plant cycles as VTU time series (the layout `import` reads)"),
     "train": ("train", "train the DeepForge soft sensor on a dataset"),
+    "calibrate": ("calibrate", "calibrate a soft sensor's bounds and alarm on held-out cycles"),
     "evaluate": ("evaluate", "accuracy of a soft-sensor checkpoint on a dataset split"),
     "closed-loop": ("closed_loop", "plant + IR camera + soft sensor + controller, judged on "
                     "the plant"),

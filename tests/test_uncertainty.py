@@ -23,7 +23,7 @@ from deepforge_ros.model.frozen import FrozenNetwork
 from deepforge_ros.model.inference import SoftSensor, decision_inputs
 from deepforge_ros.model.network import NetworkConfig, build_network
 from deepforge_ros.model.onnx_runtime import OnnxError, export_onnx, sidecar_path
-from deepforge_ros.model.train import TrainSettings, train
+from deepforge_ros.model.train import TrainSettings, recalibrate, train
 from deepforge_ros.model.uncertainty import (
     Calibration,
     bounds,
@@ -70,40 +70,62 @@ def test_conformal_bounds_cover_exchangeable_data_even_with_wrong_scales() -> No
         assert naive.mean() < level - 0.2
 
 
-def _synthetic_fields(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def _synthetic_fields(n_cycles: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Three samples (k = 1, 2, 3) per cycle; at k = 3 the errors are twice what the scales
+    say (as the hardest stroke), and a cycle's three errors share a common part."""
+    n = 3 * n_cycles
+    k = np.tile(np.arange(1, layout.N_STROKES + 1), n_cycles)
     shape = (n, *layout.STATE_SHAPE)
     mean = rng.normal(30.0, 3.0, shape).astype(np.float32)
     scale = rng.uniform(0.5, 1.5, shape).astype(np.float32)
-    targets = (mean + rng.laplace(0.0, scale)).astype(np.float32)
+    common = np.repeat(rng.laplace(0.0, 1.0, (n_cycles, *layout.STATE_SHAPE)), 3, axis=0)
+    wrong = np.where(k == 3, 2.0, 1.0)[:, None, None, None]
+    error = (0.5 * common + rng.laplace(0.0, 1.0, shape)) * scale * wrong
+    targets = (mean + error).astype(np.float32)
     contour_mean = rng.normal(1000.0, 30.0, (n, layout.N_CONTOUR))
     contour_scale = rng.uniform(2.0, 4.0, (n, layout.N_CONTOUR))
     measured = contour_mean + rng.laplace(0.0, contour_scale)
-    k = np.tile(np.arange(1, layout.N_STROKES + 1), n // layout.N_STROKES + 1)[:n]
     return {"targets": targets, "mean": mean, "scale": scale, "measured": measured,
             "contour_mean": contour_mean, "contour_scale": contour_scale, "k": k}
 
 
-def test_field_a_bound_is_simultaneous_and_alarm_rate_is_as_calibrated() -> None:
+def test_field_a_bound_covers_each_stroke_and_alarm_rate_is_as_calibrated() -> None:
+    """Calibrated per stroke: y3, whose scales are 2x too small here, is covered as well as
+    y1 and y2 (a quantile pooled over the strokes would under-cover y3)."""
     rng = np.random.default_rng(11)
     mask = load_spec().mask
-    cal, test = _synthetic_fields(3000, rng), _synthetic_fields(6000, rng)
+    cal, test = _synthetic_fields(1500, rng), _synthetic_fields(3000, rng)
     calibration = calibrate(cal["targets"], cal["mean"], cal["scale"], cal["measured"],
                             cal["contour_mean"], cal["contour_scale"], cal["k"], mask,
-                            n_cycles=1000, noise_max_k=0.0)
+                            n_cycles=1500, noise_max_k=0.0)
     g = layout.GRAIN_SIZE
+    true_max = test["targets"][:, g][:, mask].max(axis=1)
+    mu, sd = test["mean"][:, g][:, mask], test["scale"][:, g][:, mask]
+    at = np.argmax(mu, axis=1)[:, None]
+    cal_mu, cal_sd = cal["mean"][:, g][:, mask], cal["scale"][:, g][:, mask]
+    cal_at = np.argmax(cal_mu, axis=1)[:, None]
+    pooled_scores = ((cal["targets"][:, g][:, mask].max(axis=1)
+                      - np.take_along_axis(cal_mu, cal_at, 1)[:, 0])
+                     / np.take_along_axis(cal_sd, cal_at, 1)[:, 0])
     for level in (0.8, 0.9, 0.95):
-        b = bounds(calibration, test["mean"], test["scale"], level)
-        true_max = test["targets"][:, g][:, mask].max(axis=1)
-        assert level - 0.02 <= np.mean(true_max <= b.grain_a_upper_um) <= level + 0.02
+        i = calibration.index(level)
+        b = bounds(calibration, test["mean"], test["scale"], test["k"], level)
+        for k in (1, 2, 3):
+            covered = (true_max <= b.grain_a_upper_um)[test["k"] == k]
+            assert level - 0.025 <= covered.mean() <= level + 0.025, (level, k)
+        assert np.all(b.grain_a_upper_um >= mu.max(axis=1))
+        # One quantile pooled over the strokes under-covers the stroke whose errors are
+        # larger: what per-stroke calibration is for.
+        pooled = conformal_quantile(pooled_scores, level)
+        upper = np.take_along_axis(mu, at, 1)[:, 0] + pooled * np.take_along_axis(sd, at, 1)[:, 0]
+        assert np.mean((true_max <= upper)[test["k"] == 3]) < level - 0.04
         # The per-node (marginal) quantile at the largest prediction covers much less: the
         # true maximum of many nodes is often at another node or above the predicted one.
         # That is why field A has its own score.
-        mu, sd = test["mean"][:, g][:, mask], test["scale"][:, g][:, mask]
-        at = np.argmax(mu, axis=1)[:, None]
-        marginal = (np.take_along_axis(mu, at, 1)[:, 0] + calibration.channel[
-            calibration.index(level), g] * np.take_along_axis(sd, at, 1)[:, 0])
+        marginal = (np.take_along_axis(mu, at, 1)[:, 0]
+                    + calibration.channel[i, test["k"] - 1, g]
+                    * np.take_along_axis(sd, at, 1)[:, 0])
         assert np.mean(true_max <= marginal) < level - 0.05
-        assert np.all(b.grain_a_upper_um >= mu.max(axis=1))
     stat = consistency(test["measured"], test["contour_mean"], test["contour_scale"])
     flagged = stat > calibration.alarm_threshold[test["k"] - 1]
     assert 0.002 <= flagged.mean() <= 0.025  # calibrated to 1 % per check
@@ -111,6 +133,7 @@ def test_field_a_bound_is_simultaneous_and_alarm_rate_is_as_calibrated() -> None
     assert np.mean(shifted > calibration.alarm_threshold[test["k"] - 1]) > 0.9
     again = Calibration.from_dict(calibration.to_dict())
     np.testing.assert_array_equal(again.field_a, calibration.field_a)
+    assert again.finite_levels == (0.5, 0.8, 0.9, 0.95, 0.99)
     with pytest.raises(ValueError, match="incomplete"):
         Calibration.from_dict({"levels": [0.9]})
 
@@ -193,12 +216,14 @@ def test_onnx_backend_equals_numpy_and_refuses_a_stale_sidecar(
              for i in range(5) for k in (1, 2, 3)]
     c = np.stack([b[0] for b in batch])
     r = np.stack([b[1] for b in batch])
+    onnx.level = numpy_.level = 0.5  # finite with the 2 validation cycles of this tiny set
     a, b = onnx.estimate(c, r), numpy_.estimate(c, r)
     span = np.ptp(data.states, axis=(0, 1, 3, 4))  # each channel's range in the dataset
     for channel in range(layout.N_CHANNELS):
         assert np.abs(a.states[:, channel] - b.states[:, channel]).max() <= 1e-4 * span[channel]
     np.testing.assert_allclose(a.next_contour_c, b.next_contour_c, atol=1e-3)
     assert a.bounds is not None and b.bounds is not None
+    assert np.isfinite(a.bounds.grain_a_upper_um).all()
     np.testing.assert_allclose(a.bounds.grain_a_upper_um, b.bounds.grain_a_upper_um, atol=1e-2)
     np.testing.assert_allclose(onnx.predict(c, r), a.states, atol=1e-5)
     # A sidecar exported from another network is refused (auto falls back, onnx raises).
@@ -223,3 +248,19 @@ def test_evaluate_reports_coverage_and_alarm_rates(trained: tuple[Path, Path]) -
         assert set(row["channels"]) == set(layout.CHANNELS)
         assert all(0.0 <= v <= 1.0 for v in row["channels"].values())
     assert u["alarm"]["cycles"] == 15 and set(u["alarm"]["per_check"]) == {"1", "2", "3"}
+    assert set(u["coverage"][0]["grain_a_max_per_stroke"]) == {"1", "2", "3"}
+
+
+def test_recalibration_on_other_cycles_gives_a_new_model(trained: tuple[Path, Path],
+                                                         tmp_path: Path) -> None:
+    dataset_path, output = trained
+    with pytest.raises(ValueError, match="trained on"):
+        recalibrate(output, dataset_path, tmp_path / "no.pt")
+    others = tmp_path / "others.npz"
+    generate(others, 4, seed=77, workers=1, progress=False, settings=PlantSettings(refine=1),
+             variation="training")
+    fresh = recalibrate(output, others, tmp_path / "recalibrated.pt")
+    assert fresh.model_id != load_checkpoint(output).model_id
+    assert fresh.calibration is not None and fresh.calibration.n_cycles == 4
+    assert fresh.metrics["calibration"]["sha256"] == load(others).sha256
+    assert SoftSensor.load(tmp_path / "recalibrated.pt").backend == "onnx"

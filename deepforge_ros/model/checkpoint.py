@@ -45,15 +45,18 @@ def _hash_tensor(digest: Any, name: str, tensor: torch.Tensor) -> None:
 
 
 def compute_model_id(state_dict: dict[str, torch.Tensor], normalization: Normalization,
-                     config: NetworkConfig, calibration: Calibration | None = None) -> str:
+                     config: NetworkConfig,
+                     calibration: Calibration | dict[str, Any] | None = None) -> str:
     """16 hex digits of a SHA-256 over weights + normalization + architecture (sorted names).
 
-    The conformal calibration, when there is one, is hashed too: it decides the bounds.
+    The conformal calibration, when there is one, is hashed too (as stored: its plain
+    dictionary): it decides the bounds.
     """
     digest = hashlib.sha256()
     digest.update(json.dumps(config.to_dict(), sort_keys=True).encode())
     if calibration is not None:
-        digest.update(json.dumps(calibration.to_dict(), sort_keys=True).encode())
+        plain = calibration.to_dict() if isinstance(calibration, Calibration) else calibration
+        digest.update(json.dumps(_plain(plain), sort_keys=True).encode())
     norm = normalization.to_dict()
     digest.update(str(norm.pop("contour_mode")).encode())
     for name in sorted(norm):
@@ -145,8 +148,12 @@ def _read(path: Path) -> dict[str, Any]:
     return blob
 
 
-def load_checkpoint(path: Path | str) -> Checkpoint:
-    """Read, verify (format version, shapes, model_id) and build the network in eval mode."""
+def load_checkpoint(path: Path | str, calibration: bool = True) -> Checkpoint:
+    """Read, verify (format version, shapes, model_id) and build the network in eval mode.
+
+    ``calibration=False`` leaves a stored calibration unread (its model id is still checked):
+    to calibrate a checkpoint anew (``train.recalibrate``), whatever format its old one had.
+    """
     path = Path(path)
     blob = _read(path)
     version = blob.get("format_version")
@@ -158,8 +165,9 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
         normalization = Normalization.from_dict(dict(blob["normalization"]))
         state = blob["state_dict"]
         stored_id = str(blob["model_id"])
-        calibration = (Calibration.from_dict(dict(blob["calibration"]))
-                       if "calibration" in blob else None)
+        raw_calibration = dict(blob["calibration"]) if "calibration" in blob else None
+        parsed = (Calibration.from_dict(raw_calibration)
+                  if raw_calibration is not None and calibration else None)
     except (KeyError, TypeError, ValueError) as error:
         raise CheckpointError(path, f"incomplete or invalid entry ({error!r})") from error
     network = DeepForgeNet(config)
@@ -171,7 +179,7 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     if problems:
         raise CheckpointError(path, "weights do not match the architecture: "
                               + "; ".join(problems[:5]))
-    actual_id = compute_model_id(state, normalization, config, calibration)
+    actual_id = compute_model_id(state, normalization, config, raw_calibration)
     if actual_id != stored_id:
         raise CheckpointError(path, f"model_id mismatch: stored {stored_id}, content hashes to "
                               f"{actual_id} (modified after saving?)")
@@ -181,4 +189,4 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
                       dataset=dict(blob.get("dataset", {})),
                       training=dict(blob.get("training", {})),
                       metrics=dict(blob.get("metrics", {})), model_id=stored_id, path=path,
-                      created_utc=str(blob.get("created_utc", "")), calibration=calibration)
+                      created_utc=str(blob.get("created_utc", "")), calibration=parsed)

@@ -87,23 +87,26 @@ def uncertainty_report(calibration: Calibration, heads: HeadOutputs,
     """Nominal vs empirical coverage of the bounds and the alarm rates on one split.
 
     Coverage per level: per channel the fraction of node values inside mu +- q b, and for
-    field A the fraction of samples whose largest true grain size is below the bound. Alarm:
-    the fraction of checks (per k) and of cycles (any of their checks) above the threshold;
-    on presses like the calibration ones that is the false-alarm rate, on others the
-    detection rate.
+    field A the fraction of samples (all k, and per k) whose largest true grain size is below
+    the bound. Alarm: the fraction of checks (per k) and of cycles (any of their online checks,
+    s1 and s2) above the threshold; on presses like the calibration ones that is the
+    false-alarm rate, on others the detection rate.
     """
     g = layout.GRAIN_SIZE
     mask = calibration.field_a_mask
     true_max = targets[:, g][:, mask].max(axis=1)
     coverage = []
     for level in calibration.levels:
-        b = bounds(calibration, heads.states, heads.scale, level)
+        b = bounds(calibration, heads.states, heads.scale, ks, level)
         inside = np.abs(targets - heads.states) <= b.half_width
         coverage.append({
             "level": level,
             "channels": {name: float(inside[:, c].mean())
                          for c, name in enumerate(layout.CHANNELS)},
             "grain_a_max": float(np.mean(true_max <= b.grain_a_upper_um)),
+            "grain_a_max_per_stroke": {
+                str(k): float(np.mean((true_max <= b.grain_a_upper_um)[ks == k]))
+                for k in range(1, layout.N_STROKES + 1) if np.any(ks == k)},
             "grain_a_bound_above_prediction_um": float(np.mean(
                 b.grain_a_upper_um - heads.states[:, g][:, mask].max(axis=1))),
         })
@@ -115,12 +118,17 @@ def uncertainty_report(calibration: Calibration, heads: HeadOutputs,
                       if np.any(ks == k) else float("nan")}
              for k in range(1, layout.N_STROKES + 1)}
     ids = np.unique(cycles)
-    any_flag = np.array([flagged[cycles == c].any() for c in ids])
+    # A part is flagged online by the checks of s1 and s2 (s3 comes after the last stroke
+    # start, the graph does not check it); the offline rate over all three is given too.
+    online = np.asarray(ks) < layout.N_STROKES
+    any_flag = np.array([flagged[(cycles == c) & online].any() for c in ids])
+    any_flag_3 = np.array([flagged[cycles == c].any() for c in ids])
     return {"levels": list(calibration.levels), "coverage": coverage,
             "alarm": {"false_rate_per_check_calibrated": calibration.alarm_false_rate,
                       "thresholds": calibration.alarm_threshold.tolist(),
                       "per_check": per_k, "cycles": len(ids),
-                      "cycle_rate": float(any_flag.mean()) if len(ids) else 0.0},
+                      "cycle_rate": float(any_flag.mean()) if len(ids) else 0.0,
+                      "cycle_rate_with_s3": float(any_flag_3.mean()) if len(ids) else 0.0},
             "calibration": {"n_cycles": calibration.n_cycles,
                             "noise_max_k": calibration.noise_max_k}}
 

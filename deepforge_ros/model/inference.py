@@ -488,7 +488,7 @@ class SoftSensor:
             ValueError: inputs that break the rules of ``check_contours``, ``check_rows`` or
                 ``check_pairing``, or batches of different sizes.
         """
-        c, s = self._checked_normalized(contours_c, strategy_rows)
+        c, s, _ = self._checked_normalized(contours_c, strategy_rows)
         if self._onnx is not None:
             out = np.asarray(self._onnx.run(c, s)[0]).reshape(len(c), -1)
         else:
@@ -512,7 +512,7 @@ class SoftSensor:
         if not self.has_uncertainty:
             raise ValueError("this soft sensor has no uncertainty heads (train it with "
                              "--uncertainty)")
-        c, s = self._checked_normalized(contours_c, strategy_rows)
+        c, s, k = self._checked_normalized(contours_c, strategy_rows)
         if self._onnx is not None and self._onnx.has_heads:
             states, contour, state_scale, contour_scale = (
                 np.asarray(a).reshape(len(c), -1) for a in self._onnx.run(c, s))
@@ -531,14 +531,18 @@ class SoftSensor:
         scale = (state_scale * self._output_scale).reshape(shape)
         contour_c = contour * self._contour_scale + self._contour_lo
         contour_k = contour_scale * self._contour_scale
-        bound = (bounds(self.calibration, physical, scale, self.level)
+        bound = (bounds(self.calibration, physical, scale, k, self.level)
                  if self.calibration is not None else None)
         return Estimate(physical, scale.astype(np.float32), contour_c.astype(np.float32),
                         contour_k.astype(np.float32), bound)
 
     def _checked_normalized(self, contours_c: ArrayLike, strategy_rows: ArrayLike
-                            ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """Checked, normalized (B, 3, 32) contours and (B, 9) strategy of a batch."""
+                            ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32],
+                                       npt.NDArray[np.intp]]:
+        """Checked, normalized (B, 3, 32) contours, (B, 9) strategy and (B,) strokes k.
+
+        A sample's k is its number of present strategy rows (``data.window``).
+        """
         contours, rows = _batched(contours_c, strategy_rows)
         if len(rows) != len(contours):
             raise ValueError(f"batch sizes differ: {len(contours)} contours, {len(rows)} "
@@ -547,7 +551,8 @@ class SoftSensor:
         row_present, stroke_one = check_rows(rows)
         check_pairing(contour_present, row_present)
         return (self._normalized_contours(contours, contour_present),
-                self._normalized_rows(rows, row_present, stroke_one))
+                self._normalized_rows(rows, row_present, stroke_one),
+                row_present.sum(axis=1).astype(np.intp))
 
     def encode(self, contours_c: ArrayLike) -> ContourEncoding:
         """Run checked (P, 3, 32) contour windows (C) through the network's contour branch.

@@ -29,7 +29,7 @@ import torch
 from deepforge_ros import layout
 from deepforge_ros.dataset import Dataset
 from deepforge_ros.model import evaluate as evaluation
-from deepforge_ros.model.checkpoint import save_checkpoint
+from deepforge_ros.model.checkpoint import Checkpoint, save_checkpoint
 from deepforge_ros.model.data import (
     Augmentation,
     ContourNorm,
@@ -213,6 +213,57 @@ def calibrate_network(network: DeepForgeNet, data: TensorSet, norm: Normalizatio
     return calibrate(data.samples.targets, heads.states, heads.scale, heads.measured_contour_c,
                      heads.contour_c, heads.contour_scale_k, data.samples.k, load_spec().mask,
                      n_cycles=len(np.unique(data.samples.cycle)), noise_max_k=noise_max_k)
+
+
+def recalibrate(checkpoint: Path | str, dataset: Path | str, output: Path | str,
+                split: str = "all", seed: int = 0, onnx: bool = True) -> Checkpoint:
+    """Calibrate a checkpoint's bounds and alarm anew on held-out cycles, and save it.
+
+    The network and normalization are the checkpoint's; the calibration is computed on
+    ``split`` of ``dataset`` (default every cycle: a set of its own, never trained on nor used
+    for early stopping), with the training's IR noise (``calibrate_network``). The new
+    checkpoint has a new model id (the calibration is part of it) and records where its
+    calibration came from; ``onnx`` writes its sidecar.
+
+    Raises:
+        ValueError: a network without the heads, an unknown split, or a split of no cycles.
+    """
+    from deepforge_ros.model.checkpoint import load_checkpoint
+    from deepforge_ros.model.data import concat_tensors
+
+    ckpt = load_checkpoint(checkpoint, calibration=False)
+    if not (ckpt.config.contour_head and ckpt.config.scale_rank > 0):
+        raise ValueError(f"{checkpoint}: the network has no contour and scale heads")
+    noise = float(ckpt.training.get("noise_max_k", TrainSettings().noise_max_k))
+    info = ckpt.dataset
+    data = prepare(dataset, contour_key=info.get("contour_key"),
+                   split_seed=int(info.get("split_seed", 0)),
+                   fractions=tuple(info.get("fractions", (0.8, 0.1, 0.1))),
+                   normalization=ckpt.normalization)
+    if data.identity["sha256"] == info.get("sha256") and split in ("all", "train"):
+        raise ValueError("calibrating on cycles the network was trained on gives bounds that "
+                         "are too narrow: use another dataset, or its val / test split")
+    if split == "all":
+        tensors = concat_tensors([data.splits[name] for name in ("train", "val", "test")])
+    elif split in data.splits:
+        tensors = data.splits[split]
+    else:
+        raise ValueError(f"unknown split {split!r} (train, val, test or all)")
+    if len(tensors) == 0:
+        raise ValueError(f"split {split!r} of {dataset} holds no samples")
+    calibration = calibrate_network(ckpt.network, tensors, ckpt.normalization, noise, seed)
+    record = {"dataset": data.identity["path"], "sha256": data.identity["sha256"],
+              "split": split, "seed": seed, "samples": len(tensors),
+              "replaces_model_id": ckpt.model_id}
+    metrics = dict(ckpt.metrics, calibration=record)
+    save_checkpoint(output, ckpt.network, ckpt.normalization, dataset=ckpt.dataset,
+                    training=ckpt.training, metrics=metrics, calibration=calibration)
+    fresh = load_checkpoint(output)
+    if onnx:
+        from deepforge_ros.model.onnx_runtime import export_onnx, sidecar_path
+
+        export_onnx(fresh.network, fresh.model_id, sidecar_path(output))
+    return fresh
 
 
 def _scheduler(optimizer: torch.optim.Optimizer, settings: TrainSettings) -> Any:

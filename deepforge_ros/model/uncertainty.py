@@ -14,10 +14,16 @@ the scales' own calibration:
   of the next contour s_k, per k: a threshold at its (1 - false-alarm rate) quantile flags a
   press that does not behave as the presses the sensor was trained on.
 
-The quantile is the conformal one, the ceil((n + 1) level)-th smallest of n scores; coverage
-holds for cycles exchangeable with the calibration cycles (the training ranges), not beyond:
-the model card reports it on plant variants outside them. Kinetics differences are invisible
-to the camera: for them only the bound, not the alarm, can help.
+Every quantile is calibrated per stroke k (y1, y2, y3), on one score per held-out cycle, so
+the guarantee is exact for each k on its own (the spec is judged on y3): the ceil((n + 1)
+level)-th smallest of the n cycles' scores. Coverage holds for cycles exchangeable with the
+calibration cycles (presses inside the training ranges), not beyond them: the model card reports
+it on presses outside. The per-channel bounds pool the 231 nodes of a cycle, so they hold on
+average over the nodes, not for each node. With n cycles the alarm's false-alarm rate is itself
+uncertain (at n = 300 and 1 %, about +-0.6 %). A level whose rank exceeds n has no finite
+quantile (inf: the bound says nothing); ``Calibration.finite_levels`` lists the others.
+Kinetics differences are invisible to the camera: for them only the bound, not the alarm, can
+help.
 """
 
 from __future__ import annotations
@@ -63,8 +69,8 @@ class Calibration:
 
     Attributes:
         levels: the coverage levels the quantiles are for.
-        channel: (n_levels, 6) quantile of |y - mu| / b per channel.
-        field_a: (n_levels,) quantile of (max_A d - max_A mu) / b* of the grain size.
+        channel: (n_levels, 3, 6) quantile of |y - mu| / b per stroke k and channel.
+        field_a: (n_levels, 3) quantile of (max_A d - max_A mu) / b* of the grain size, per k.
         field_a_mask: (21, 11) the field A the bound was calibrated for.
         alarm_threshold: (3,) threshold of T for s1, s2, s3 at ``alarm_false_rate``.
         alarm_false_rate: the false-alarm rate per check the thresholds are set to.
@@ -83,8 +89,8 @@ class Calibration:
 
     def __post_init__(self) -> None:
         n = len(self.levels)
-        shapes = {"channel": (n, layout.N_CHANNELS), "field_a": (n,),
-                  "alarm_threshold": (N_CHECKS,)}
+        shapes = {"channel": (n, layout.N_STROKES, layout.N_CHANNELS),
+                  "field_a": (n, layout.N_STROKES), "alarm_threshold": (N_CHECKS,)}
         for name, shape in shapes.items():
             value = np.asarray(getattr(self, name), dtype=np.float64)
             negative = name != "field_a" and (value < 0).any()  # field A's may be < 0
@@ -97,6 +103,12 @@ class Calibration:
             raise ValueError("calibration field_a_mask must be a non-empty (21, 11) mask")
         object.__setattr__(self, "field_a_mask", mask)
         object.__setattr__(self, "levels", tuple(float(v) for v in self.levels))
+
+    @property
+    def finite_levels(self) -> tuple[float, ...]:
+        """The levels whose quantiles are all finite (enough calibration cycles)."""
+        return tuple(level for i, level in enumerate(self.levels)
+                     if np.isfinite(self.channel[i]).all() and np.isfinite(self.field_a[i]).all())
 
     def index(self, level: float) -> int:
         """The row of a calibrated level."""
@@ -135,6 +147,8 @@ def calibrate(targets: FloatArray, mean: FloatArray, scale: FloatArray,
               alarm_false_rate: float = ALARM_FALSE_RATE) -> Calibration:
     """Conformal quantiles from held-out samples, everything in physical units.
 
+    One sample per cycle and stroke k is expected (the quantiles are taken per k).
+
     Args:
         targets: (S, 6, 21, 11) the true states.
         mean: (S, 6, 21, 11) their predictions.
@@ -150,14 +164,17 @@ def calibrate(targets: FloatArray, mean: FloatArray, scale: FloatArray,
         alarm_false_rate: the false-alarm rate per check of the alarm thresholds.
     """
     mask = np.asarray(field_a_mask, dtype=bool)
+    ks = np.asarray(k)
     node_scores = np.abs(targets - mean) / scale  # (S, 6, 21, 11)
-    channel = np.array([[conformal_quantile(node_scores[:, c], level)
-                         for c in range(layout.N_CHANNELS)] for level in levels])
     top, top_scale = _field_a_top(mean, scale, mask)
     field_scores = (targets[:, layout.GRAIN_SIZE][:, mask].max(axis=1) - top) / top_scale
-    field_a = np.array([conformal_quantile(field_scores, level) for level in levels])
+    strokes = range(1, layout.N_STROKES + 1)
+    channel = np.array([[[conformal_quantile(node_scores[ks == j, c], level)
+                          for c in range(layout.N_CHANNELS)] for j in strokes]
+                        for level in levels])
+    field_a = np.array([[conformal_quantile(field_scores[ks == j], level) for j in strokes]
+                        for level in levels])
     stat = consistency(contour_measured_c, contour_mean_c, contour_scale_k)
-    ks = np.asarray(k)
     thresholds = np.array([conformal_quantile(stat[ks == j], 1.0 - alarm_false_rate)
                            for j in range(1, N_CHECKS + 1)])
     return Calibration(tuple(levels), channel, field_a, mask, thresholds, alarm_false_rate,
@@ -180,12 +197,18 @@ class Bounds:
 
 
 def bounds(calibration: Calibration, mean: FloatArray, scale: FloatArray,
-           level: float = DEFAULT_LEVEL) -> Bounds:
-    """The bounds of (B, 6, 21, 11) predictions and scales (physical units) at ``level``."""
+           k: npt.ArrayLike, level: float = DEFAULT_LEVEL) -> Bounds:
+    """The bounds of (B, 6, 21, 11) predictions and scales (physical units) at ``level``.
+
+    ``k`` is the stroke (1..3) of each prediction, or one k for all.
+    """
     i = calibration.index(level)
-    half = calibration.channel[i][None, :, None, None] * scale
+    ks = np.broadcast_to(np.asarray(k, dtype=np.intp), (len(mean),)) - 1
+    if ks.min(initial=0) < 0 or ks.max(initial=0) >= layout.N_STROKES:
+        raise ValueError(f"k must be in 1..{layout.N_STROKES}")
+    half = calibration.channel[i][ks][:, :, None, None] * scale
     top, top_scale = _field_a_top(mean, scale, calibration.field_a_mask)
-    upper = top + calibration.field_a[i] * top_scale
+    upper = top + calibration.field_a[i][ks] * top_scale
     return Bounds(level, half.astype(np.float32), upper.astype(np.float32))
 
 
