@@ -117,3 +117,21 @@ def test_a_dataset_across_presses_records_each_press(tmp_path: Path) -> None:
     rows = load(fixed).plant_parameters
     assert rows is not None
     np.testing.assert_array_equal(rows, np.tile(VARIANTS["friction-dry-0.6"].vector(), (2, 1)))
+
+
+def test_the_docs_tables_are_the_code() -> None:
+    """docs/uncertainty.md lists the training ranges and the variant suite as the code has
+    them (one source of truth: the code; the page must not drift from it)."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "uncertainty.md").read_text()
+    ranges = {}
+    presses = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0].startswith("`"):
+            low, high = (float(v) for v in cells[2].split(" - "))
+            ranges[cells[0].strip("`")] = (float(cells[1]), low, high, cells[3])
+        elif len(cells) == 3 and cells[2] in ("inside", "outside"):
+            presses[cells[0]] = cells[2] == "outside"
+    assert ranges == {p.name: (getattr(NOMINAL, p.name), p.low, p.high, p.scale)
+                      for p in TRAINING_RANGES}
+    assert presses == {name: bool(outside_training(v)) for name, v in VARIANTS.items()}
