@@ -54,9 +54,10 @@ def disturbed_suite(n: int = 50, seed: int = 2024) -> list[Scenario]:
 
 SUITES = {"paper": lambda: [PAPER_CASE, NOMINAL_CASE], "disturbed-50": disturbed_suite,
           "disturbed-10": lambda: disturbed_suite(10),
-          # the suite each press of the variant suite runs: the paper's two cases and four
-          # disturbed ones (another seed than disturbed-50's)
-          "press-6": lambda: [PAPER_CASE, NOMINAL_CASE, *disturbed_suite(4, seed=2026)]}
+          # the suite each press of the variant suite runs: the paper's case and five
+          # disturbed ones (another seed than disturbed-50's); every one has a forced first
+          # wait, so the oracle searches two waits (144 plans), not three (1728)
+          "press-6": lambda: [PAPER_CASE, *disturbed_suite(5, seed=2026)]}
 
 
 @dataclass(frozen=True)
