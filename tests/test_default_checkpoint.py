@@ -16,6 +16,7 @@ import torch
 from deepforge_ros import layout
 from deepforge_ros.model.checkpoint import compute_model_id, load_checkpoint
 from deepforge_ros.model.inference import SoftSensor, decision_inputs, default_checkpoint_path
+from deepforge_ros.model.train import point_model_id
 from sim_plant.dataset import sample_strategies
 from sim_plant.process import Plant
 
@@ -24,6 +25,7 @@ PAPER_TARGET_PCT = {"temperature_c": 0.4, "ux_mm": 0.1, "uy_mm": 0.1, "eqplast":
 MARGIN = 1.5
 FRESH_SEED = 4242  # the shipped model's data used seed 20261213 (see the model card)
 FRESH_CYCLES = 10
+POINT_MODEL_ID = "82fc65aed571b87a"
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +79,15 @@ def test_the_shipped_model_knows_its_uncertainty_and_runs_on_its_onnx_sidecar(
     assert sensor.calibration.n_cycles >= 150
     assert np.all(np.isfinite(sensor.calibration.field_a))
     assert np.all(np.isfinite(sensor.calibration.alarm_threshold))
+
+
+def test_the_shipped_fields_are_those_of_the_point_model_the_records_name() -> None:
+    """The heads were trained on a frozen point predictor (``train_heads``): its fields are
+    model 82fc65aed571b87a's, the model the closed-loop and production records were made with
+    (docs/results/*: provenance), so those records stand for the shipped model."""
+    checkpoint = load_checkpoint(default_checkpoint_path())
+    assert point_model_id(checkpoint) == POINT_MODEL_ID
+    assert checkpoint.training["point_model_id"] == POINT_MODEL_ID
 
 
 @pytest.mark.parametrize("channel", list(PAPER_TARGET_PCT))

@@ -23,7 +23,13 @@ from deepforge_ros.model.frozen import FrozenNetwork
 from deepforge_ros.model.inference import SoftSensor, decision_inputs
 from deepforge_ros.model.network import NetworkConfig, build_network
 from deepforge_ros.model.onnx_runtime import OnnxError, export_onnx, sidecar_path
-from deepforge_ros.model.train import TrainSettings, recalibrate, train
+from deepforge_ros.model.train import (
+    TrainSettings,
+    point_model_id,
+    recalibrate,
+    train,
+    train_heads,
+)
 from deepforge_ros.model.uncertainty import (
     Calibration,
     bounds,
@@ -264,3 +270,41 @@ def test_recalibration_on_other_cycles_gives_a_new_model(trained: tuple[Path, Pa
     assert fresh.calibration is not None and fresh.calibration.n_cycles == 4
     assert fresh.metrics["calibration"]["sha256"] == load(others).sha256
     assert SoftSensor.load(tmp_path / "recalibrated.pt").backend == "onnx"
+
+
+def test_heads_on_a_frozen_point_predictor_keep_its_fields_bit_for_bit(
+        trained: tuple[Path, Path], tmp_path: Path) -> None:
+    """train_heads: the base network's fields are unchanged (same point-model id; the numpy
+    path the MPC runs gives the same bits, torch's wider output product rounds within 1e-7),
+    only the new heads learned, and the result is calibrated."""
+    dataset_path, _ = trained
+    base = tmp_path / "base.pt"
+    train(dataset_path, base, epochs=2, settings=TrainSettings(num_threads=1), progress=False)
+    output = tmp_path / "heads.pt"
+    train_heads(base, dataset_path, output, epochs=3, scale_rank=8, progress=False)
+    with_heads, plain = load_checkpoint(output), load_checkpoint(base)
+    assert point_model_id(with_heads) == plain.model_id != with_heads.model_id
+    assert with_heads.training["point_model_id"] == plain.model_id
+    contours, strategy = torch.rand(6, 3, 32), torch.rand(6, 9)
+    with torch.inference_mode():
+        out = with_heads.network.forward_all(contours, strategy)
+        torch.testing.assert_close(out.states, plain.network(contours, strategy), rtol=0,
+                                   atol=1e-6)
+    data = load(dataset_path)
+    rows = data.strategy_rows()
+    c = np.stack([decision_inputs(3, data.observed_contours_c[i], rows[i])[0] for i in range(5)])
+    r = np.stack([decision_inputs(3, data.observed_contours_c[i], rows[i])[1] for i in range(5)])
+    np.testing.assert_array_equal(SoftSensor.load(output, backend="numpy").predict(c, r),
+                                  SoftSensor.load(base, backend="numpy").predict(c, r))
+    assert out.contour is not None and with_heads.calibration is not None
+    fresh = build_network(replace_config(with_heads.config), seed=0)
+    last = f"head.{len(fresh.head) - 1}.weight"
+    moved = with_heads.network.state_dict()[last][-layout.N_CONTOUR:]
+    assert not torch.equal(moved, fresh.state_dict()[last][-layout.N_CONTOUR:])
+    with pytest.raises(ValueError, match="heads already"):
+        train_heads(output, dataset_path, tmp_path / "twice.pt", epochs=1, progress=False)
+
+
+def replace_config(config: NetworkConfig) -> NetworkConfig:
+    """The same architecture (to rebuild the freshly initialized heads of ``train_heads``)."""
+    return NetworkConfig.from_dict(config.to_dict())

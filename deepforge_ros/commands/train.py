@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="add the contour head and the scale head: the next contour for "
                              "the mismatch alarm, Laplace scales that a split-conformal "
                              "calibration on the validation split turns into bounds")
+    parser.add_argument("--heads-on", metavar="CHECKPOINT", default=None,
+                        help="keep this trained point predictor frozen (its fields bit for "
+                             "bit) and train only the contour and scale heads on --dataset "
+                             "(e.g. cycles across presses); implies --uncertainty")
     parser.add_argument("--scale-rank", type=int, default=32,
                         help="width of the scale head's low-rank layer (default 32)")
     parser.add_argument("--no-onnx", action="store_true",
@@ -77,6 +81,22 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = (NetworkConfig(contour_head=True, scale_rank=args.scale_rank)
                   if args.uncertainty else NetworkConfig())
+        if args.heads_on:
+            from deepforge_ros.model.train import train_heads
+
+            result = train_heads(
+                args.heads_on, args.dataset, args.output, epochs=args.epochs,
+                scale_rank=args.scale_rank, lr=args.lr, seed=args.seed,
+                settings=TrainSettings(loss_weights=parse_channel_weights(args.channel_weight),
+                                       split_seed=args.split_seed,
+                                       contour_key=args.contour_key,
+                                       noise_max_k=args.noise_max, p_missing=args.p_missing,
+                                       num_threads=args.threads),
+                progress=not args.no_progress, onnx=not args.no_onnx)
+            print(f"{result.checkpoint}: model_id {result.model_id}, heads trained "
+                  f"{result.epochs_run} epochs ({result.seconds_per_epoch:.2f} s/epoch) on a "
+                  f"frozen point predictor")
+            return 0
         settings = TrainSettings(
             loss_weights=parse_channel_weights(args.channel_weight),
             split_seed=args.split_seed, contour_key=args.contour_key,

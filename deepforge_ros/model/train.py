@@ -39,6 +39,7 @@ from deepforge_ros.model.data import (
     prepare,
 )
 from deepforge_ros.model.network import (
+    N_OUTPUTS,
     DeepForgeNet,
     NetworkConfig,
     build_network,
@@ -213,6 +214,142 @@ def calibrate_network(network: DeepForgeNet, data: TensorSet, norm: Normalizatio
     return calibrate(data.samples.targets, heads.states, heads.scale, heads.measured_contour_c,
                      heads.contour_c, heads.contour_scale_k, data.samples.k, load_spec().mask,
                      n_cycles=len(np.unique(data.samples.cycle)), noise_max_k=noise_max_k)
+
+
+def point_model_id(checkpoint: Checkpoint) -> str:
+    """The model id of a checkpoint's point predictor alone (the paper network inside it).
+
+    A network with heads whose point predictor came from another checkpoint
+    (``train_heads``) has that checkpoint's id here: its fields are that model's.
+    """
+    from deepforge_ros.model.checkpoint import compute_model_id
+
+    config = replace(checkpoint.config, contour_head=False, scale_rank=0)
+    state = {k: v for k, v in checkpoint.network.state_dict().items()
+             if not k.startswith("scale.")}
+    last = f"head.{len(checkpoint.network.head) - 1}"
+    state[f"{last}.weight"] = state[f"{last}.weight"][:N_OUTPUTS]
+    state[f"{last}.bias"] = state[f"{last}.bias"][:N_OUTPUTS]
+    return compute_model_id(state, checkpoint.normalization, config)
+
+
+def train_heads(base: Path | str, dataset: Path | str, output: Path | str, epochs: int = 300,
+                scale_rank: int = 32, lr: float = 1e-3, seed: int = 0,
+                settings: TrainSettings | None = None, progress: bool = True,
+                onnx: bool = False) -> TrainResult:
+    """Give a trained point predictor the contour and scale heads, trained on other cycles.
+
+    The base checkpoint's network predicts the fields, bit for bit as before: its weights are
+    frozen (eval mode, no dropout). Only the new heads learn, on ``dataset`` (typically cycles
+    across presses, ``--plant-variation training``): the contour head (32 new rows of the last
+    layer) the next contour, the scale head the Laplace scales of the base network's own errors
+    there. So the point prediction keeps the accuracy it has on the plant it was trained on,
+    and the bounds learn how far it can be off on the presses the dataset spans. The
+    calibration is then done on the dataset's validation split (``calibrate_network``; use
+    ``recalibrate`` with cycles of their own for a clean one).
+
+    Raises:
+        ValueError: the base network already has heads, or the dataset is unusable.
+    """
+    from deepforge_ros.model.checkpoint import load_checkpoint
+
+    settings = replace(settings or TrainSettings(), epochs=epochs, lr=lr, seed=seed,
+                       patience=epochs, lr_schedule="cosine")
+    base_ckpt = load_checkpoint(base)
+    if base_ckpt.config.contour_head or base_ckpt.config.scale_rank:
+        raise ValueError(f"{base}: the network has heads already")
+    config = replace(base_ckpt.config, contour_head=True, scale_rank=scale_rank)
+    norm = base_ckpt.normalization
+    data = prepare(dataset, settings.contour_key, settings.split_seed, settings.fractions,
+                   normalization=norm)
+    network = build_network(config, seed)
+    fresh = network.state_dict()
+    weights = dict(base_ckpt.network.state_dict())
+    last = f"head.{len(network.head) - 1}"
+    for name in (f"{last}.weight", f"{last}.bias"):  # the fields' rows, then new contour rows
+        weights[name] = torch.cat((weights[name], fresh[name][N_OUTPUTS:]))
+    weights.update({k: v for k, v in fresh.items() if k.startswith("scale.")})
+    network.load_state_dict(weights)
+    network.eval()  # the frozen point predictor runs as at inference: no dropout
+    out_layer = network.head[-1]
+    assert network.scale is not None and isinstance(out_layer, torch.nn.Linear)
+    trained = [out_layer.weight, out_layer.bias, *network.scale.parameters()]
+    for parameter in network.parameters():
+        parameter.requires_grad_(any(parameter is t for t in trained))
+    keep = torch.zeros(config.n_head_outputs, 1)
+    keep[N_OUTPUTS:] = 1.0  # only the contour rows of the shared last layer learn
+    out_layer.weight.register_hook(lambda grad: grad * keep)
+    out_layer.bias.register_hook(lambda grad: grad * keep[:, 0])
+    optimizer = torch.optim.Adam(trained, lr=lr)
+    scheduler = _scheduler(optimizer, settings)
+    generator = torch.Generator().manual_seed(seed + 1)
+    augmentation = Augmentation(settings.noise_max_k, settings.p_missing)
+    train_set, val_set = data.splits["train"], data.splits["val"]
+    weights_c = settings.channel_weights()
+    history: list[dict[str, float]] = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(settings.num_threads)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=epochs, unit="epoch", desc="heads")
+    try:
+        for epoch in range(epochs):
+            clock = time.perf_counter()
+            total = 0.0
+            for batch in torch.randperm(len(train_set), generator=generator).split(
+                    settings.batch_size):
+                loss = _heads_loss(network, train_set, batch, augmentation, norm, generator,
+                                   weights_c, 1.0)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                total += float(loss.detach()) * len(batch)
+            if scheduler is not None:
+                scheduler.step()
+            history.append({"epoch": epoch + 1, "train_loss": total / len(train_set),
+                            "val_loss": mean_loss(network, val_set, weights=weights_c),
+                            "lr": optimizer.param_groups[0]["lr"],
+                            "seconds": time.perf_counter() - clock})
+            if bar is not None:
+                bar.set_postfix(loss=f"{history[-1]['train_loss']:.4f}", refresh=False)
+                bar.update(1)
+    finally:
+        torch.set_num_threads(threads)
+        if bar is not None:
+            bar.close()
+    for parameter in network.parameters():
+        parameter.requires_grad_(False)
+    calibration = calibrate_network(network, val_set, norm, settings.noise_max_k, seed + 2)
+    metrics: dict[str, Any] = {"point_prediction": base_ckpt.metrics}
+    for split in ("val", "test"):
+        if len(data.splits[split]):
+            metrics[f"heads_dataset_{split}"] = evaluation.summary(network, data.splits[split],
+                                                                   norm)
+    seconds = [h["seconds"] for h in history]
+    training = {
+        **base_ckpt.training,
+        "point_model_id": base_ckpt.model_id,
+        "heads": {**settings.to_dict(), "scale_rank": scale_rank,
+                  "epochs_run": len(history), "dataset": data.identity,
+                  "seconds_per_epoch_median": float(np.median(seconds)),
+                  "loss": "contour MAE + Laplace NLL of the scales, the point predictor frozen",
+                  "history_final": history[-1]},
+        "parameters": parameter_count(network),
+    }
+    output = Path(output)
+    model_id = save_checkpoint(output, network, norm, dataset=base_ckpt.dataset,
+                               training=training, metrics=metrics, calibration=calibration)
+    write_history(output, history, "heads on a frozen point predictor")
+    if onnx:
+        from deepforge_ros.model.onnx_runtime import export_onnx, sidecar_path
+
+        export_onnx(network, model_id, sidecar_path(output))
+    return TrainResult(checkpoint=output, model_id=model_id, best_epoch=len(history),
+                       best_val_loss=history[-1]["val_loss"], epochs_run=len(history),
+                       stopped_early=False, seconds_per_epoch=float(np.median(seconds)),
+                       history=history, metrics=metrics)
 
 
 def recalibrate(checkpoint: Path | str, dataset: Path | str, output: Path | str,
