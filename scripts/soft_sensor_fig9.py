@@ -4,11 +4,10 @@
 
 The figure shows the test cases ``deepforge evaluate --plot`` picked (a median and the worst
 sample after stroke 3, recorded as ``plot_cases`` in docs/results/soft_sensor_test_eval.json).
-Their strategies and presses are rows of the training set's Latin hypercube over strategy and
-press (seed and size recorded in the same report's dataset block); this script re-simulates
-just those cycles on their presses, feeds what the camera reads of their contours s0..s2 and
-their strategy rows to the shipped soft sensor, and draws prediction, truth and error with
-``deepforge_ros.model.evaluate.plot_cases``.
+Their strategies are rows of the training set's Latin hypercube (seed and size recorded in the
+same report's dataset block); this script re-simulates just those cycles on the FE plant, feeds
+their observable contours s0..s2 and strategy rows to the shipped soft sensor, and draws
+prediction, truth and error with ``deepforge_ros.model.evaluate.plot_cases``.
 """
 
 from __future__ import annotations
@@ -24,34 +23,30 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 RECORDED = ROOT / "docs" / "results" / "soft_sensor_test_eval.json"
 OUTPUT = ROOT / "docs" / "img" / "soft_sensor_fig9.png"
-DATASET_CYCLES, DATASET_SEED = 2000, 20261222  # README: deepforge dataset --cycles --seed
+DATASET_CYCLES, DATASET_SEED = 2000, 20261213  # README: deepforge dataset --cycles --seed
 
 
 def main(argv: list[str] | None = None) -> int:
     from deepforge_ros import layout
     from deepforge_ros.model.evaluate import plot_cases
     from deepforge_ros.model.inference import SoftSensor
-    from sim_plant.dataset import press_plant, sample_design
-    from sim_plant.material import DEFAULT_MATERIAL
-    from sim_plant.process import PlantSettings
+    from sim_plant.dataset import sample_strategies
+    from sim_plant.process import Plant
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=str(OUTPUT))
     args = parser.parse_args(argv)
     cases = json.loads(RECORDED.read_text())["plot_cases"]
-    strategies, presses = sample_design(DATASET_CYCLES, DATASET_SEED, "training")
-    assert presses is not None
-    sensor = SoftSensor.load(None)
+    strategies = sample_strategies(DATASET_CYCLES, DATASET_SEED)
+    sensor, plant = SoftSensor.load(None), Plant()
     preds, trues = [], []
     for case in cases:
         cycle, k = int(case["cycle"]), int(case["k"])
-        strategy, press = strategies[cycle], presses[cycle]
-        plant, dies = press_plant(press, PlantSettings(), DEFAULT_MATERIAL)
-        result = plant.simulate(strategy, dies=dies)
-        observed = press.camera_reading_c(result.observed_contours_c)
+        strategy = strategies[cycle]
+        result = plant.simulate(strategy)
         window = np.arange(k - 3, k)  # contours s_(k-3)..s_(k-1), strokes k-2..k
         present = window >= 0
-        contours = np.where(present[:, None], observed[np.maximum(window, 0)],
+        contours = np.where(present[:, None], result.observed_contours_c[np.maximum(window, 0)],
                             0.0).astype(np.float32)
         rows = np.zeros((3, 3), dtype=np.float32)
         for i, stroke in enumerate(window):
