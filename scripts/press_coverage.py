@@ -67,17 +67,19 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 0.38 * len(rows) + 1.6), sharey=True)
     colors = ["tab:red" if r["outside_training"] else "tab:blue" for r in rows]
     left.barh(y, [r["grain_a_bound_coverage"] for r in rows], color=colors)
+    for i, r in enumerate(rows):  # how far above the prediction the bound sits, on average
+        left.text(0.02, i, f"bound {r['grain_a_bound_above_prediction_um']:+.1f} um above the "
+                  "prediction", va="center", fontsize=7, color="white")
     left.axvline(LEVEL, color="black", linestyle="--", linewidth=1)
     left.set_xlim(0, 1.02)
-    left.set_xlabel(f"share of parts whose largest true grain size in A is below the {LEVEL:g} "
-                    "bound", fontsize=8)
-    left.set_title(f"bound of the largest grain size in field A (nominal {LEVEL:g}, dashed)",
-                   fontsize=9)
+    left.set_xlabel(f"share of parts whose largest true grain size in A is below the bound "
+                    f"(dashed: {LEVEL:g})", fontsize=8)
+    left.set_title(f"{LEVEL:g} bound of the largest grain size in A: coverage "
+                   f"({rows[0]['cycles']} parts per press)", fontsize=9)
     right.barh(y, [r["alarm_cycle_rate"] for r in rows], color=colors)
     right.set_xlim(0, 1.02)
-    right.set_xlabel("share of parts with a mismatch alarm (s1-s3)", fontsize=8)
-    right.set_title("mismatch alarm (false alarm on the blue presses, detection on the red)",
-                    fontsize=9)
+    right.set_xlabel("share of parts flagged by the checks of s1 and s2", fontsize=8)
+    right.set_title("mismatch alarm (blue: false alarms, red: detections)", fontsize=9)
     left.set_yticks(y, names, fontsize=8)
     left.invert_yaxis()
     for ax in (left, right):
