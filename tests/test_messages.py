@@ -146,3 +146,33 @@ def test_custom_message_crosses_processes_on_isolated_domain() -> None:
         assert len(record["data"]) == layout.N_CHANNELS * layout.N_ROWS * layout.N_COLS
         assert all(math.isclose(v, index + 0.25 * k, rel_tol=1e-6)
                    for k, v in enumerate(record["data"]))
+
+
+def test_fields_carry_the_soft_sensor_uncertainty_through_cdr() -> None:
+    """Bounds, the newest contour check and the alarm survive encode, CDR and decode; fields
+    without uncertainty (the plant's truth, a model without heads) decode as None."""
+    from deepforge_ros.graph.data import Fields, Source, Uncertainty
+    from deepforge_ros.graph.decode import fields_from_msg
+    from deepforge_ros.nodes.convert import fields_to_msg
+
+    rng = np.random.default_rng(3)
+    half = rng.uniform(0.0, 5.0, layout.STATE_SHAPE).astype(np.float32)
+    state = rng.uniform(0.0, 50.0, layout.STATE_SHAPE).astype(np.float32)
+    u = Uncertainty(0.9, half, 47.5, 1.25, 2.0, True)
+    for fields in (Fields(5, "press1-000001", 2, Source.SOFT_SENSOR, "m", state, 0.5, u),
+                   Fields(5, "press1-000001", 2, Source.GROUND_TRUTH, "fe-plant", state)):
+        raw = serialize_message(fields_to_msg(fields))
+        back = fields_from_msg(deserialize_message(raw, MicrostructureField))
+        np.testing.assert_array_equal(back.data, fields.data)
+        if fields.uncertainty is None:
+            assert back.uncertainty is None
+            continue
+        assert back.uncertainty is not None
+        np.testing.assert_array_equal(back.uncertainty.half_width, half)
+        assert (back.uncertainty.coverage, back.uncertainty.grain_a_upper_um,
+                back.uncertainty.consistency, back.uncertainty.consistency_threshold,
+                back.uncertainty.mismatch_alarm) == pytest.approx((0.9, 47.5, 1.25, 2.0, True))
+    bad = fields_to_msg(Fields(5, "p", 1, Source.SOFT_SENSOR, "m", state, 0.5, u))
+    bad.half_width = half.ravel()[:10]
+    with pytest.raises(ValueError, match="half_width has 10 values"):
+        fields_from_msg(bad)
