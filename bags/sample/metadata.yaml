@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 7999669908
+    nanoseconds: 6996961984
   starting_time:
-    nanoseconds_since_epoch: 1797511360496074402
-  message_count: 62
+    nanoseconds_since_epoch: 1797916200216957050
+  message_count: 61
   topics_with_message_count:
     - topic_metadata:
         name: /press1/ir_camera/image
@@ -93,7 +93,7 @@ rosbag2_bagfile_information:
               sec: 9223372036
               nsec: 854775807
             avoid_ros_namespace_conventions: false
-        type_description_hash: RIHS01_66ae69e675d346c0754e6b8da841d6827f43e5abaacb1c422ff9a88e3d1a3574
+        type_description_hash: RIHS01_a82bae528cee29d4ebea8dc9ccad26abd3782281cc462bc1eeb6aa83e5e71f9e
       message_count: 3
     - topic_metadata:
         name: /press1/press/wait_time_cmd
@@ -137,7 +137,7 @@ rosbag2_bagfile_information:
               sec: 9223372036
               nsec: 854775807
             avoid_ros_namespace_conventions: false
-        type_description_hash: RIHS01_66ae69e675d346c0754e6b8da841d6827f43e5abaacb1c422ff9a88e3d1a3574
+        type_description_hash: RIHS01_a82bae528cee29d4ebea8dc9ccad26abd3782281cc462bc1eeb6aa83e5e71f9e
       message_count: 3
     - topic_metadata:
         name: /press1/deepforge/grain_size_image
@@ -204,7 +204,7 @@ rosbag2_bagfile_information:
               nsec: 854775807
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-      message_count: 21
+      message_count: 20
     - topic_metadata:
         name: /clock
         type: rosgraph_msgs/msg/Clock
@@ -230,15 +230,15 @@ rosbag2_bagfile_information:
   compression_format: ""
   compression_mode: ""
   relative_file_paths:
-    - 20261217T124238Z-4dfc_0.mcap
+    - 20261222T050958Z-20e3_0.mcap
   files:
-    - path: 20261217T124238Z-4dfc_0.mcap
+    - path: 20261222T050958Z-20e3_0.mcap
       starting_time:
-        nanoseconds_since_epoch: 1797511360496074402
+        nanoseconds_since_epoch: 1797916200216957050
       duration:
-        nanoseconds: 7999669908
-      message_count: 62
+        nanoseconds: 6996961984
+      message_count: 61
   custom_data:
     deepforge_ros/namespace: /press1
-    deepforge_ros/run_id: 20261217T124238Z-4dfc
+    deepforge_ros/run_id: 20261222T050958Z-20e3
   ros_distro: jazzy
