@@ -27,6 +27,7 @@ from deepforge_ros.model.checkpoint import Checkpoint, load_checkpoint
 from deepforge_ros.model.data import (
     Augmentation,
     Normalization,
+    Prepared,
     TensorSet,
     concat_tensors,
     prepare,
@@ -222,6 +223,32 @@ def _report(pred: torch.Tensor, true: torch.Tensor, ks: np.ndarray, cycles: np.n
             "worst": worst_cases(pred, true, cycles, ks, ranges, n_worst)}
 
 
+def checkpoint_split(ckpt: Checkpoint, dataset: Dataset | Path | str, split: str
+                     ) -> tuple[Prepared, TensorSet]:
+    """A dataset prepared as a checkpoint was, and one of its splits.
+
+    The checkpoint's normalization, split seed and fractions; ``split`` is ``train``, ``val``,
+    ``test`` or ``all`` of them.
+
+    Raises:
+        ValueError: an unknown split, or a split without samples.
+    """
+    info = ckpt.dataset
+    data = prepare(dataset, contour_key=info.get("contour_key"),
+                   split_seed=int(info.get("split_seed", 0)),
+                   fractions=tuple(info.get("fractions", (0.8, 0.1, 0.1))),
+                   normalization=ckpt.normalization)
+    if split == "all":
+        tensors = concat_tensors([data.splits[name] for name in ("train", "val", "test")])
+    elif split in data.splits:
+        tensors = data.splits[split]
+    else:
+        raise ValueError(f"unknown split {split!r} (train, val, test or all)")
+    if len(tensors) == 0:
+        raise ValueError(f"split {split!r} of {data.identity['path']} holds no samples")
+    return data, tensors
+
+
 def evaluate(checkpoint: Checkpoint | Path | str, dataset: Dataset | Path | str,
              split: str = "test", noise_k: float = DEFAULT_NOISE_K, noise_seed: int = 0,
              n_worst: int = 10, plot: Path | str | None = None) -> dict[str, Any]:
@@ -232,22 +259,11 @@ def evaluate(checkpoint: Checkpoint | Path | str, dataset: Dataset | Path | str,
     """
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
     info = ckpt.dataset
-    data = prepare(dataset, contour_key=info.get("contour_key"),
-                   split_seed=int(info.get("split_seed", 0)),
-                   fractions=tuple(info.get("fractions", (0.8, 0.1, 0.1))),
-                   normalization=ckpt.normalization)
+    data, tensors = checkpoint_split(ckpt, dataset, split)
     same_dataset = data.identity["sha256"] == info.get("sha256")
     if same_dataset and info.get("split_cycles") not in (None, data.identity["split_cycles"]):
         raise ValueError("the split rebuilt from the checkpoint's seed differs from the one it "
                          "was trained with")
-    if split == "all":
-        tensors = concat_tensors([data.splits[name] for name in ("train", "val", "test")])
-    elif split in data.splits:
-        tensors = data.splits[split]
-    else:
-        raise ValueError(f"unknown split {split!r} (train, val, test or all)")
-    if len(tensors) == 0:
-        raise ValueError(f"split {split!r} of {data.identity['path']} holds no samples")
     norm = ckpt.normalization
     true = torch.from_numpy(tensors.samples.targets)
     ranges = split_ranges(true)

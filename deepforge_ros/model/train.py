@@ -366,28 +366,15 @@ def recalibrate(checkpoint: Path | str, dataset: Path | str, output: Path | str,
         ValueError: a network without the heads, an unknown split, or a split of no cycles.
     """
     from deepforge_ros.model.checkpoint import load_checkpoint
-    from deepforge_ros.model.data import concat_tensors
 
     ckpt = load_checkpoint(checkpoint, calibration=False)
     if not (ckpt.config.contour_head and ckpt.config.scale_rank > 0):
         raise ValueError(f"{checkpoint}: the network has no contour and scale heads")
     noise = float(ckpt.training.get("noise_max_k", TrainSettings().noise_max_k))
-    info = ckpt.dataset
-    data = prepare(dataset, contour_key=info.get("contour_key"),
-                   split_seed=int(info.get("split_seed", 0)),
-                   fractions=tuple(info.get("fractions", (0.8, 0.1, 0.1))),
-                   normalization=ckpt.normalization)
-    if data.identity["sha256"] == info.get("sha256") and split in ("all", "train"):
+    data, tensors = evaluation.checkpoint_split(ckpt, dataset, split)
+    if data.identity["sha256"] == ckpt.dataset.get("sha256") and split in ("all", "train"):
         raise ValueError("calibrating on cycles the network was trained on gives bounds that "
                          "are too narrow: use another dataset, or its val / test split")
-    if split == "all":
-        tensors = concat_tensors([data.splits[name] for name in ("train", "val", "test")])
-    elif split in data.splits:
-        tensors = data.splits[split]
-    else:
-        raise ValueError(f"unknown split {split!r} (train, val, test or all)")
-    if len(tensors) == 0:
-        raise ValueError(f"split {split!r} of {dataset} holds no samples")
     calibration = calibrate_network(ckpt.network, tensors, ckpt.normalization, noise, seed)
     record = {"dataset": data.identity["path"], "sha256": data.identity["sha256"],
               "split": split, "seed": seed, "samples": len(tensors),
