@@ -196,12 +196,13 @@ def check_ros_environment() -> Check:
 
 
 def check_numerics() -> Check:
-    """The numerical, recording and plotting packages import; reports their versions."""
+    """The numerical, recording, plotting and inference packages import; their versions."""
     missing = []
     versions = []
     for module, distribution in (("numpy", "numpy"), ("scipy", "scipy"), ("mcap", "mcap"),
                                  ("rosbags", "rosbags"), ("yaml", "PyYAML"),
-                                 ("matplotlib", "matplotlib")):
+                                 ("matplotlib", "matplotlib"),
+                                 ("onnxruntime", "onnxruntime")):
         try:
             importlib.import_module(module)
             versions.append(f"{distribution} {distribution_version(distribution)}")
