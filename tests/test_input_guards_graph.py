@@ -147,8 +147,10 @@ def miscalibrated(tmp_path_factory: pytest.TempPathFactory
     root: Path = tmp_path_factory.mktemp("guards_camera")
     graph = NodeGraph(root / "logs", dict(os.environ), ns, {
         "plant": plant({"image_encoding": "16UC1", "raw_scale": 10.0, "raw_offset": 2731.5}),
+        # a generous grace for the frame: this test is about its scale, not its timing (on a
+        # loaded machine a 16UC1 frame once arrived after the default 0.5 s)
         "soft_sensor": {"use_sim_time": True, "frame_timeout_s": 2.0,
-                        "diagnostics_period_s": 0.5},
+                        "diagnostics_period_s": 0.5, "frame_grace_s": 3.0},
         "mpc": {"use_sim_time": True}})
     probe = Probe(ns)
     try:
