@@ -346,12 +346,16 @@ def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None =
         ax_true, ax_pred, ax_diff, ax_wait = (fig.add_subplot(grid[i, j]) for j in (0, 1, 4, 7))
         met = spec.met(true)
         n_over = spec.violations(true)
+        final = cycle.predicted.get(layout.N_STROKES)
+        u = final.uncertainty if final is not None else None
+        bound = (f" ({u.coverage:g} bound {u.grain_a_upper_um:.1f}"
+                 f"{', ALARM' if u.mismatch_alarm else ''})" if u is not None else "")
         verdict = "in spec" if met else f"OUT OF SPEC ({n_over} node{'s' * (n_over != 1)})"
         for ax, data, title in (
                 (ax_true, true, f"true final grain size (FE plant)\nmax in A "
                                 f"{true[spec.mask].max():.1f} um: {verdict}"),
                 (ax_pred, predicted, "soft sensor's estimate after the quench\nmax in A "
-                                     f"{np.nanmax(predicted[spec.mask]):.1f} um")):
+                                     f"{np.nanmax(predicted[spec.mask]):.1f} um{bound}")):
             image = plots.draw_grain(ax, data, spec)
             ax.set_title(title, fontsize=8)
             plots.node_axes(ax, xlabel=last, ylabel=ax is ax_true)
