@@ -8,7 +8,8 @@ set, evaluates the checkpoint on every cycle of each (``deepforge_ros.model.eval
 noise up to the calibration's on the inputs), and writes
 ``docs/results/soft_sensor_presses.json`` (with provenance) and the figure
 ``docs/img/soft_sensor_presses.png``: per press, the empirical coverage of the 0.9 bound of the
-largest grain size in field A, and the share of parts the alarm flags.
+largest grain size in field A (over every estimate: parts x y1..y3), and the share of parts the
+alarm flags.
 """
 
 from __future__ import annotations
@@ -72,8 +73,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
                   "prediction", va="center", fontsize=7, color="white")
     left.axvline(LEVEL, color="black", linestyle="--", linewidth=1)
     left.set_xlim(0, 1.02)
-    left.set_xlabel(f"share of parts whose largest true grain size in A is below the bound "
-                    f"(dashed: {LEVEL:g})", fontsize=8)
+    left.set_xlabel(f"share of estimates (parts x y1..y3) whose largest true grain size in A "
+                    f"is below the bound (dashed: {LEVEL:g})", fontsize=8)
     left.set_title(f"{LEVEL:g} bound of the largest grain size in A: coverage "
                    f"({rows[0]['cycles']} parts per press)", fontsize=9)
     right.barh(y, [r["alarm_cycle_rate"] for r in rows], color=colors)
