@@ -70,7 +70,7 @@ from deepforge_ros.nodes.common import (
     usage,
 )
 from sim_plant.scenarios import PRODUCTION_RUNS, SUITES, Scenario
-from sim_plant.variation import VARIANTS
+from sim_plant.variation import NOMINAL, VARIANTS
 
 NS = 1_000_000_000
 SCENARIOS = (*SUITES, *PRODUCTION_RUNS, "custom")
@@ -349,17 +349,11 @@ class PlantNode(DeepForgeNode):
         return f"{self.press}-{self.session}-{n + 1:06d}"
 
     def _camera(self, scenario: CycleRecipe, n: int) -> Any:
-        from sim_plant.camera import CameraSettings, IRCamera
+        from sim_plant.camera import IRCamera
 
         self.get_logger().info(f"{self._workpiece_id(n)}: {scenario.name}")
-        noise = float(getattr(scenario, "ir_noise_k", 0.0))
-        settings = CameraSettings(noise_sigma_k=noise)
-        if self.press_variant is not None:  # the part's true emissivity, the camera's setting
-            press = self.press_variant
-            settings = CameraSettings(noise_sigma_k=noise,
-                                      surface_emissivity=press.surface_emissivity,
-                                      emissivity_error=press.camera_emissivity
-                                      - press.surface_emissivity)
+        settings = (self.press_variant or NOMINAL).camera_settings(
+            float(getattr(scenario, "ir_noise_k", 0.0)))  # the press's emissivities
         return IRCamera(settings, seed=int(getattr(scenario, "seed", 0)) + n)
 
     # ------------------------------------------------------------------ status

@@ -26,6 +26,7 @@ from scipy.stats import qmc
 from deepforge_ros import layout
 from deepforge_ros.dataset import PLANT_PARAMETERS
 from deepforge_ros.radiometry import radiance_relative, temperature_from_radiance
+from sim_plant.camera import CameraSettings
 from sim_plant.dies import DieState
 from sim_plant.material import DEFAULT_MATERIAL, Material
 
@@ -121,6 +122,15 @@ class PlantVariation:
         w = self.die_state_weight
         return DieState(preheat_c + w * (production.lower_c - preheat_c),
                         preheat_c + w * (production.upper_c - preheat_c), production.elapsed_s)
+
+    def camera_settings(self, noise_sigma_k: float) -> CameraSettings:
+        """The synthetic camera on this press: the part's true emissivity, the camera's setting.
+
+        The nominal press gives the camera's defaults (emissivity 0.8, set correctly).
+        """
+        return CameraSettings(noise_sigma_k=noise_sigma_k,
+                              surface_emissivity=self.surface_emissivity,
+                              emissivity_error=self.camera_emissivity - self.surface_emissivity)
 
     def camera_reading_c(self, true_c: npt.ArrayLike) -> FloatArray:
         """What the camera reads for a true surface temperature (C), blur and noise aside.

@@ -162,15 +162,10 @@ def sensor_view(predictor: Any, scenario: Scenario, contours: list[Any],
 
 def _camera(scenario: Scenario, press: PlantVariation | None = None) -> Any:
     """The scenario's camera: its noise, and the press's true and assumed emissivities."""
-    from sim_plant.camera import CameraSettings, IRCamera
+    from sim_plant.camera import IRCamera
+    from sim_plant.variation import NOMINAL
 
-    settings = CameraSettings(noise_sigma_k=scenario.ir_noise_k)
-    if press is not None:
-        settings = CameraSettings(noise_sigma_k=scenario.ir_noise_k,
-                                  surface_emissivity=press.surface_emissivity,
-                                  emissivity_error=press.camera_emissivity
-                                  - press.surface_emissivity)
-    return IRCamera(settings, seed=scenario.seed)
+    return IRCamera((press or NOMINAL).camera_settings(scenario.ir_noise_k), seed=scenario.seed)
 
 
 def measure_contour(camera: Any, plant: Any, state: Any,
