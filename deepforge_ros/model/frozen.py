@@ -253,11 +253,6 @@ class FrozenNetwork:
         out += bias
         return out
 
-    @property
-    def has_heads(self) -> bool:
-        """Whether the network has both the contour and the scale head."""
-        return self._contour_out is not None and self._scale is not None
-
     def heads(self, hidden: Float32Array
               ) -> tuple[Float32Array, Float32Array, Float32Array]:
         """(M, H_last) last hidden layer -> the contour and scale heads (normalized).

@@ -448,7 +448,7 @@ class SoftSensor:
     @property
     def has_uncertainty(self) -> bool:
         """Whether the network has the contour and scale heads (``estimate`` works)."""
-        return self.frozen.has_heads
+        return self.checkpoint.config.has_uncertainty
 
     def alarm_threshold(self, contour_index: int) -> float:
         """The mismatch alarm's threshold for contour s_k (k = 1..3; NaN: not calibrated)."""

@@ -74,6 +74,11 @@ class NetworkConfig:
             raise ValueError(f"scale_rank must be >= 0, got {self.scale_rank}")
 
     @property
+    def has_uncertainty(self) -> bool:
+        """Both heads: what the calibrated bounds and the mismatch alarm need."""
+        return self.contour_head and self.scale_rank > 0
+
+    @property
     def n_head_outputs(self) -> int:
         """Width of the last linear layer: the fields, then the next contour if predicted."""
         return N_OUTPUTS + (layout.N_CONTOUR if self.contour_head else 0)

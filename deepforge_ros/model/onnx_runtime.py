@@ -63,8 +63,7 @@ def export_onnx(network: DeepForgeNet, model_id: str, output: Path | str) -> Pat
 
     output = Path(output)
     network = network.eval()
-    heads = network.config.contour_head and network.config.scale_rank > 0
-    names = OUTPUTS_WITH_HEADS if heads else OUTPUTS_WITH_HEADS[:1]
+    names = OUTPUTS_WITH_HEADS if network.config.has_uncertainty else OUTPUTS_WITH_HEADS[:1]
     batch = torch.export.Dim("batch", min=1)
     example = (torch.zeros(2, 3, 32), torch.zeros(2, 9))
     tmp = output.with_name(output.name + ".tmp")

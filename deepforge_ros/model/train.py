@@ -368,7 +368,7 @@ def recalibrate(checkpoint: Path | str, dataset: Path | str, output: Path | str,
     from deepforge_ros.model.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(checkpoint, calibration=False)
-    if not (ckpt.config.contour_head and ckpt.config.scale_rank > 0):
+    if not ckpt.config.has_uncertainty:
         raise ValueError(f"{checkpoint}: the network has no contour and scale heads")
     noise = float(ckpt.training.get("noise_max_k", TrainSettings().noise_max_k))
     data, tensors = evaluation.checkpoint_split(ckpt, dataset, split)
@@ -623,7 +623,7 @@ def _run(settings: TrainSettings, config: NetworkConfig, output: Path, data: Pre
     network.load_state_dict(best_state)
     network.eval()
     calibration = None
-    if config.contour_head and config.scale_rank > 0 and len(val_set):
+    if config.has_uncertainty and len(val_set):
         calibration = calibrate_network(network, val_set, norm, settings.noise_max_k,
                                         seed=settings.seed + 2)
     metrics: dict[str, Any] = {"best_val_loss": best_val, "best_epoch": best_epoch}
