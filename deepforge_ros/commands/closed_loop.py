@@ -85,6 +85,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _started(predictor: Any) -> dict[str, Any]:
+    """The code and model a run starts with (a long suite must not name a later commit)."""
+    from deepforge_ros.provenance import provenance
+
+    return provenance(
+        model_id=predictor.model_id if predictor is not None else None,
+        dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
+                        if predictor is not None else None),
+        command="deepforge closed-loop " + " ".join(sys.argv[2:]))
+
+
 def controllers_of(args: argparse.Namespace) -> list[str]:
     """The controllers to run: as given, else open-loop and mpc for a production run, else mpc."""
     if args.controllers:
@@ -134,14 +145,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         forced = None if args.forced_first_wait < 0 else args.forced_first_wait
         scenarios = [scenario_from_options(args.oven, args.transport, forced, args.ir_noise)]
-    from deepforge_ros.provenance import provenance
 
-    # The code and model the run starts with (a long suite must not name a later commit).
-    started = provenance(
-        model_id=predictor.model_id if predictor is not None else None,
-        dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
-                        if predictor is not None else None),
-        command="deepforge closed-loop " + " ".join(sys.argv[2:]))
+    started = _started(predictor)
     try:
         with cluster(args.workers, args.scheduler) as client:
             report = run_suite(loop, scenarios, controllers, client=client,
@@ -181,7 +186,6 @@ def _run_presses(args: argparse.Namespace, loop: Any, controllers: list[str],
     """The suite (default press-6) on each named press, totals inside / outside the ranges."""
     from deepforge_ros.control.closed_loop import SUITES, run_press_suite, save_report
     from deepforge_ros.parallel import ClusterError, cluster
-    from deepforge_ros.provenance import provenance
     from sim_plant.variation import VARIANTS
 
     names = list(VARIANTS) if args.press == ["all"] else list(args.press)
@@ -191,26 +195,20 @@ def _run_presses(args: argparse.Namespace, loop: Any, controllers: list[str],
               f"{', '.join(VARIANTS)}", file=sys.stderr)
         return 2
     scenarios = SUITES[args.suite or "press-6"]()
-    started = provenance(
-        model_id=predictor.model_id if predictor is not None else None,
-        dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
-                        if predictor is not None else None),
-        command="deepforge closed-loop " + " ".join(sys.argv[2:]))
+    started = _started(predictor)
 
-    def done(name: str, block: dict[str, Any]) -> None:
+    partial: dict[str, Any] = {"presses": {}}
+
+    def keep(name: str, block: dict[str, Any]) -> None:
+        partial["presses"][name] = block
         met = ", ".join(f"{c} {b['spec_met']}/{len(scenarios)}"
                         for c, b in block["controllers"].items())
         print(f"  {name}: {met}", file=sys.stderr, flush=True)
         if args.output:  # a long suite keeps what it has
             save_report({"partial": True, "provenance": started, **partial}, args.output)
 
-    partial: dict[str, Any] = {"presses": {}}
     try:
         with cluster(args.workers, args.scheduler) as client:
-            def keep(name: str, block: dict[str, Any]) -> None:
-                partial["presses"][name] = block
-                done(name, block)
-
             report = run_press_suite(predictor, loop.settings,
                                      {n: VARIANTS[n] for n in names}, scenarios, controllers,
                                      client=client, on_press=keep)
@@ -268,13 +266,8 @@ def _run_production(args: argparse.Namespace, loop: Any, controllers: list[str],
         run_production,
         save_report,
     )
-    from deepforge_ros.provenance import provenance
 
-    started = provenance(
-        model_id=predictor.model_id if predictor is not None else None,
-        dataset_sha256=(predictor.checkpoint.dataset.get("sha256")
-                        if predictor is not None else None),
-        command="deepforge closed-loop " + " ".join(sys.argv[2:]))
+    started = _started(predictor)
     production = PRODUCTION_RUNS[args.scenario]
 
     def progress(controller: str, part: Any) -> None:
