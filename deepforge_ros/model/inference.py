@@ -492,13 +492,7 @@ class SoftSensor:
         if self._onnx is not None:
             out = np.asarray(self._onnx.run(c, s)[0]).reshape(len(c), -1)
         else:
-            changed = self._threads.set(self.num_threads)
-            try:
-                pre = self.frozen.encode(c)
-                pre += self.frozen.strategy_part(s)
-                out = self.frozen.decode(pre)
-            finally:
-                self._threads.restore(changed)
+            out = self._frozen_forward(c, s)[0]
         return self._physical(out, None).reshape(-1, *layout.STATE_SHAPE)
 
     def estimate(self, contours_c: ArrayLike, strategy_rows: ArrayLike) -> Estimate:
@@ -517,15 +511,9 @@ class SoftSensor:
             states, contour, state_scale, contour_scale = (
                 np.asarray(a).reshape(len(c), -1) for a in self._onnx.run(c, s))
         else:
-            changed = self._threads.set(self.num_threads)
-            try:
-                pre = self.frozen.encode(c)
-                pre += self.frozen.strategy_part(s)
-                hidden = self.frozen.hidden(pre)
-                states = self.frozen.output(hidden)
-                contour, state_scale, contour_scale = self.frozen.heads(hidden)
-            finally:
-                self._threads.restore(changed)
+            states, heads = self._frozen_forward(c, s, heads=True)
+            assert heads is not None
+            contour, state_scale, contour_scale = heads
         shape = (-1, *layout.STATE_SHAPE)
         physical = self._physical(states, None).reshape(shape)
         scale = (state_scale * self._output_scale).reshape(shape)
@@ -535,6 +523,24 @@ class SoftSensor:
                  if self.calibration is not None else None)
         return Estimate(physical, scale.astype(np.float32), contour_c.astype(np.float32),
                         contour_k.astype(np.float32), bound)
+
+    def _frozen_forward(self, c: npt.NDArray[np.float32], s: npt.NDArray[np.float32],
+                        heads: bool = False
+                        ) -> tuple[npt.NDArray[np.float32],
+                                   tuple[npt.NDArray[np.float32], ...] | None]:
+        """Normalized inputs through the numpy copy, on the sensor's BLAS threads.
+
+        Returns the normalized flat fields and, with ``heads``, the next contour and the
+        scales (``frozen.heads``).
+        """
+        changed = self._threads.set(self.num_threads)
+        try:
+            pre = self.frozen.encode(c)
+            pre += self.frozen.strategy_part(s)
+            hidden = self.frozen.hidden(pre)
+            return self.frozen.output(hidden), (self.frozen.heads(hidden) if heads else None)
+        finally:
+            self._threads.restore(changed)
 
     def _checked_normalized(self, contours_c: ArrayLike, strategy_rows: ArrayLike
                             ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32],
