@@ -75,22 +75,53 @@ class ProductionRun:
     parts: int
     die_preheat_c: float | None = None
     part: Scenario = NOMINAL_CASE
+    oven_spread_c: float = 0.0
+    transport_spread_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.parts < 1:
             raise ValueError(f"a production run needs at least one part, got {self.parts}")
+        if not (0.0 <= self.oven_spread_c <= 100.0 and 0.0 <= self.transport_spread_s
+                <= self.part.transport_time_s):
+            raise ValueError(f"spreads {self.oven_spread_c} C / {self.transport_spread_s} s "
+                             "must be >= 0 (the transport's at most its nominal time)")
 
     def scenarios(self, parts: int | None = None) -> list[Scenario]:
-        """The run's parts in order (``parts`` overrides their number)."""
+        """The run's parts in order (``parts`` overrides their number).
+
+        With spreads, part i's oven temperature and transport time are drawn uniformly within
+        +- the spread of the nominal part's (seeded by the part's seed: the same run gives the
+        same parts).
+        """
         n = self.parts if parts is None else parts
         if n < 1:
             raise ValueError(f"a production run needs at least one part, got {n}")
-        return [replace(self.part, name=f"{self.name} part {i + 1}", seed=self.part.seed + i)
-                for i in range(n)]
+        out = []
+        for i in range(n):
+            seed = self.part.seed + i
+            oven, transport = self.part.oven_temperature_c, self.part.transport_time_s
+            if self.oven_spread_c or self.transport_spread_s:
+                rng = np.random.default_rng([seed, 20261222])
+                oven = round(oven + float(rng.uniform(-1, 1)) * self.oven_spread_c, 1)
+                transport = round(transport + float(rng.uniform(-1, 1))
+                                  * self.transport_spread_s, 1)
+            out.append(replace(self.part, name=f"{self.name} part {i + 1}", seed=seed,
+                               oven_temperature_c=oven, transport_time_s=transport))
+        return out
 
 
-PRODUCTION_RUNS = {"production-30": ProductionRun("production-30", 30)}
+PRODUCTION_RUNS = {
+    "production-30": ProductionRun("production-30", 30),
+    # issue 18's run: 50 parts whose oven (1200 +- 20 C) and transport (10 +- 5 s) vary from
+    # part to part, from preheated dies (its press and its lab are the caller's choice)
+    "production-50": ProductionRun("production-50", 50, oven_spread_c=20.0,
+                                   transport_spread_s=5.0),
+}
+# The parts a press is commissioned with before the variant suite judges it (measured, each):
+# production parts of another seed than production-50's, in steady production (their dies).
+COMMISSIONING = ProductionRun("commissioning", 5, part=replace(NOMINAL_CASE, seed=7000),
+                              oven_spread_c=20.0, transport_spread_s=5.0)
 
 
-__all__ = ["NOMINAL_CASE", "PAPER_CASE", "PRODUCTION_RUNS", "SUITES", "ProductionRun", "Scenario",
-           "disturbed_suite"]
+__all__ = ["COMMISSIONING", "NOMINAL_CASE", "PAPER_CASE", "PRODUCTION_RUNS", "SUITES",
+           "ProductionRun", "Scenario", "disturbed_suite"]

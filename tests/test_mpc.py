@@ -118,7 +118,7 @@ def test_only_large_trees_are_searched_in_bounded_batches() -> None:
     assert "evaluated, the rest bounded" in mpc.plan(history(1)).status
     for k in (2, 3):
         plan = mpc.plan(history(k))
-        assert plan.status == f"optimal over {12 ** (4 - k)} grid candidates", plan.status
+        assert plan.status.split("; ")[0] == f"optimal over {12 ** (4 - k)} grid candidates"
 
 
 def test_bounded_grid_search_stops_only_past_ties() -> None:
@@ -137,7 +137,7 @@ def test_replaced_settings_take_effect() -> None:
     mpc = WaitTimeMPC(AnalyticPredictor(), MPCSettings(spec=SPEC))
     mpc.settings = MPCSettings(spec=SPEC, grid_step_s=10.0, wait_bounds_s=(10.0, 60.0))
     plan = mpc.plan(history(2))
-    assert plan.status == "optimal over 36 grid candidates"
+    assert plan.status.split("; ")[0] == "optimal over 36 grid candidates"
     assert all(w % 10.0 == 0.0 for w in plan.wait_times_s)
 
 
@@ -250,8 +250,9 @@ def test_bounded_grid_search_equals_the_exhaustive_one_on_the_shipped_model(
     candidate meets the spec, so nothing is cut off): the bounded search's plan is the
     exhaustive one."""
     sensor = SoftSensor.load()
-    bounded = WaitTimeMPC(sensor, MPCSettings())
-    full = WaitTimeMPC(sensor, MPCSettings(grid_pruning=False))
+    # The fixed margin: a shifted contour raises the mismatch alarm, which would widen it.
+    bounded = WaitTimeMPC(sensor, MPCSettings(risk=None))
+    full = WaitTimeMPC(sensor, MPCSettings(grid_pruning=False, risk=None))
     for h in paper_histories:
         shifted = History([None if c is None else c + offset_c for c in h.contours_c],
                           list(h.waits_done_s),

@@ -30,6 +30,7 @@ the transport and add IR noise.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import itertools
 import json
@@ -45,10 +46,18 @@ import numpy as np
 import numpy.typing as npt
 
 from deepforge_ros import layout
+from deepforge_ros.control.correction import (
+    GrainCorrection,
+    Measurement,
+    MeasurementError,
+    all_nodes,
+    measurement_of,
+)
 from deepforge_ros.control.mpc import History, MPCSettings, Plan, Predictor, WaitTimeMPC
 from deepforge_ros.ir import ContourExtractionError, ContourExtractionSettings, extract_contour
 from deepforge_ros.spec import PartSpec
 from sim_plant.scenarios import (  # noqa: F401  (the suites' names, re-exported)
+    COMMISSIONING,
     NOMINAL_CASE,
     PAPER_CASE,
     PRODUCTION_RUNS,
@@ -75,6 +84,8 @@ class Decision:
     fallback: bool
     status: str
     predicted_max_grain_um: float
+    limit_um: float = math.nan  # the predicted largest grain in A the plan was held to
+    alarm: str = ""  # the soft sensor's mismatch alarm the plan saw
 
 
 @dataclass
@@ -96,6 +107,9 @@ class ScenarioResult:
     die_thermocouple_c: list[float] = field(default_factory=list)  # s0..s3 (C)
     dies: Any = field(default=None, repr=False)  # the dies when the part leaves the press
     sensor: dict[str, Any] | None = None  # ``sensor_view``: the soft sensor's bound and alarm
+    # The MPC's last prediction of the final grain-size field (21, 11), None without one: what
+    # a measurement of the part is compared with (``GrainCorrection.record_prediction``).
+    predicted_grain_um: npt.NDArray[np.float64] | None = field(default=None, repr=False)
 
     @property
     def total_wait_s(self) -> float:
@@ -112,6 +126,8 @@ class ScenarioResult:
             "predicted_max_grain_a_um": self.predicted_max_grain_a_um,
             "decision_ms": [d.solve_time_ms for d in self.decisions],
             "fallbacks": sum(d.fallback for d in self.decisions),
+            "limits_um": [d.limit_um for d in self.decisions],
+            "alarms": [d.alarm for d in self.decisions if d.alarm],
             "contour_mae_k": self.contour_errors_k, "wall_s": self.wall_s,
             "die_thermocouple_c": self.die_thermocouple_c,
             "sensor": self.sensor,
@@ -197,11 +213,14 @@ class ClosedLoop:
         press: a press other than the nominal plant (``sim_plant.variation``): the plant, its
             dies at oven exit and the camera's emissivities are the press's (``plant`` must
             then be None).
+        correction: the MPC's run-to-run correction (default: the prior). ``run`` only reads
+            it; ``commission`` and ``run_production`` update it from measured parts.
     """
 
     def __init__(self, predictor: Predictor | None, mpc_settings: MPCSettings,
                  plant: Any = None, client: Any = None,
-                 press: PlantVariation | None = None) -> None:
+                 press: PlantVariation | None = None,
+                 correction: GrainCorrection | None = None) -> None:
         from sim_plant.process import Plant
 
         self.press = press
@@ -218,8 +237,14 @@ class ClosedLoop:
         self.predictor = predictor
         self.settings = mpc_settings
         self.spec: PartSpec = mpc_settings.spec
-        self.mpc = WaitTimeMPC(predictor, mpc_settings) if predictor is not None else None
+        self.mpc = (WaitTimeMPC(predictor, mpc_settings, correction=correction)
+                    if predictor is not None else None)
         self.client = client
+
+    @property
+    def correction(self) -> GrainCorrection | None:
+        """The MPC's run-to-run correction (None without an MPC)."""
+        return self.mpc.correction if self.mpc is not None else None
 
     def run(self, scenario: Scenario, controller: str,
             oracle_waits: list[float] | None = None, dies: Any = None) -> ScenarioResult:
@@ -246,6 +271,7 @@ class ClosedLoop:
         decisions: list[Decision] = []
         oracle_plan: list[float] | None = None
         predicted_max = math.nan
+        last_plan: Plan | None = None
         for k in range(1, layout.N_STROKES + 1):
             forced = k == 1 and scenario.forced_first_wait_s is not None
             plan: Plan | None = None
@@ -268,9 +294,12 @@ class ClosedLoop:
             applied = float(scenario.forced_first_wait_s) if forced else planned[0]  # type: ignore[arg-type]
             if plan is not None:
                 predicted_max = plan.max_grain_size_um
+                last_plan = plan
             decisions.append(Decision(k, list(planned), applied, forced, solve_ms,
                                       bool(plan.fallback) if plan else False,
-                                      plan.status if plan else controller, predicted_max))
+                                      plan.status if plan else controller, predicted_max,
+                                      plan.limit_um if plan else math.nan,
+                                      plan.alarm if plan else ""))
             plant.stroke(state, scenario.upsetting_times_s[k - 1])
             plant.wait(state, applied)
             waits.append(applied)
@@ -280,6 +309,12 @@ class ClosedLoop:
         final = state.states[-1][layout.GRAIN_SIZE]
         sensor = (sensor_view(self.predictor, scenario, contours, waits)
                   if self.predictor is not None else None)
+        predicted_grain = None
+        if (last_plan is not None and not last_plan.fallback
+                and last_plan.stroke_index == layout.N_STROKES
+                and last_plan.predicted_final is not None):
+            predicted_grain = np.asarray(last_plan.predicted_final[layout.GRAIN_SIZE],
+                                         dtype=np.float64)
         return ScenarioResult(
             scenario=scenario, controller=controller, waits_s=waits, decisions=decisions,
             spec_met=self.spec.met(final), violating_nodes=self.spec.violations(final),
@@ -287,7 +322,8 @@ class ClosedLoop:
             predicted_max_grain_a_um=predicted_max, final_grain_um=np.asarray(final),
             contour_errors_k=errors, wall_s=time.perf_counter() - clock, contours_c=contours,
             die_thermocouple_c=[float(t) for t in state.die_thermocouple_c],
-            dies=None if state.dies is None else state.dies.copy(), sensor=sensor)
+            dies=None if state.dies is None else state.dies.copy(), sensor=sensor,
+            predicted_grain_um=predicted_grain)
 
     # ------------------------------------------------------------------ oracle
     def oracle_plan(self, state: Any, scenario: Scenario, waits_done: list[float]) -> list[float]:
@@ -391,6 +427,7 @@ class LoopRecipe:
     plant_settings: Any
     material: Any
     press: PlantVariation | None = None
+    correction: GrainCorrection | None = None
 
     @classmethod
     def of(cls, loop: ClosedLoop) -> LoopRecipe:
@@ -399,9 +436,10 @@ class LoopRecipe:
         checkpoint = getattr(getattr(predictor, "checkpoint", None), "path", None)
         if checkpoint is not None:  # a SoftSensor: rebuilt from its file
             return cls(str(checkpoint), getattr(predictor, "num_threads", 1), None,
-                       loop.settings, loop.plant.settings, loop.plant.material, loop.press)
+                       loop.settings, loop.plant.settings, loop.plant.material, loop.press,
+                       loop.correction)
         return cls(None, None, predictor, loop.settings, loop.plant.settings,
-                   loop.plant.material, loop.press)
+                   loop.plant.material, loop.press, loop.correction)
 
     def build(self) -> ClosedLoop:
         """Rebuild the loop on a worker (the soft sensor loaded from its checkpoint)."""
@@ -412,9 +450,12 @@ class LoopRecipe:
             from deepforge_ros.model.inference import SoftSensor
 
             predictor = SoftSensor.load(self.checkpoint, num_threads=self.num_threads)
+        correction = copy.deepcopy(self.correction)
         if self.press is not None:
-            return ClosedLoop(predictor, self.mpc_settings, press=self.press)
-        return ClosedLoop(predictor, self.mpc_settings, Plant(self.plant_settings, self.material))
+            return ClosedLoop(predictor, self.mpc_settings, press=self.press,
+                              correction=correction)
+        return ClosedLoop(predictor, self.mpc_settings, Plant(self.plant_settings, self.material),
+                          correction=correction)
 
 
 def _worker_loop(token: str, recipe: LoopRecipe) -> ClosedLoop:
@@ -541,23 +582,34 @@ def _run_distributed(loop: ClosedLoop, scenarios: list[Scenario], controllers: l
 def run_press_suite(predictor: Predictor | None, mpc_settings: MPCSettings,
                     presses: dict[str, PlantVariation], scenarios: list[Scenario],
                     controllers: list[str], client: Any = None, progress: bool = False,
-                    on_press: Callable[[str, dict[str, Any]], None] | None = None
-                    ) -> dict[str, Any]:
+                    on_press: Callable[[str, dict[str, Any]], None] | None = None,
+                    commission_parts: int = 0) -> dict[str, Any]:
     """A scenario suite on each of several presses, each judged on its own plant.
 
     The oracle searches on the press's plant; the soft sensor is the same for all. Per press
     the suite's report (``run_suite``), and totals over the presses inside and outside the
     training ranges (``press_totals``). ``on_press`` gets each press's report when done.
+
+    With ``commission_parts`` the MPC is first commissioned on each press (``commission``:
+    that many parts of ``COMMISSIONING``, each measured), from the prior, and the suite runs
+    with the correction it learned (fixed during the suite); else every press runs with the
+    prior.
     """
     from sim_plant.variation import outside_training
 
     report: dict[str, Any] = {"scenarios": [asdict(s) for s in scenarios],
                               "controllers": list(controllers), "presses": {}}
+    report["commission_parts"] = commission_parts
     for name, press in presses.items():
-        loop = ClosedLoop(predictor, mpc_settings, press=press)
+        loop = ClosedLoop(predictor, mpc_settings, press=press,
+                          correction=GrainCorrection(name) if predictor is not None else None)
+        commissioning = (commission(loop, COMMISSIONING.scenarios(commission_parts))
+                         if commission_parts and predictor is not None else [])
         block = run_suite(loop, scenarios, controllers, client=client, progress=progress)
         block.pop("_results", None)
-        block = {"press": asdict(press), "outside_training": outside_training(press), **block}
+        block = {"press": asdict(press), "outside_training": outside_training(press),
+                 "commissioning": commissioning,
+                 "correction": correction_view(loop.correction, mpc_settings.risk), **block}
         report["presses"][name] = block
         if on_press is not None:
             on_press(name, block)
@@ -616,6 +668,55 @@ def press_totals(blocks: Any) -> dict[str, Any]:
     return out
 
 
+LAB_METHOD = "simulated metallography: the FE plant's final grain size at every node of field A"
+
+
+def lab_measurement(result: ScenarioResult, spec: PartSpec, press_id: str = "") -> Measurement:
+    """What the lab reports of a finished part: the true final grain size over field A."""
+    return measurement_of(result.scenario.name, result.final_grain_um, all_nodes(spec),
+                          LAB_METHOD, press_id=press_id)
+
+
+def correction_view(correction: GrainCorrection | None,
+                    risk: float | None) -> dict[str, Any] | None:
+    """The correction in force: its bias, spread, evidence and the margin at ``risk``."""
+    if correction is None:
+        return None
+    return {"bias_um": correction.mean_um, "spread_um": correction.spread_um,
+            "measurements": correction.measurements,
+            "margin_um": correction.margin_um(risk) if risk is not None else math.nan}
+
+
+def commission(loop: ClosedLoop, parts: list[Scenario]) -> list[dict[str, Any]]:
+    """Commission the MPC on a press: forge parts in steady production, measure every one.
+
+    Each part runs under the MPC with the correction learned so far, then its prediction and
+    the lab's measurement update ``loop.correction``, as a press's first parts are sampled.
+
+    Returns:
+        One row per part: its waits, its verdict and the update (``Update`` as a dict, or the
+        reason it was refused).
+    """
+    correction = loop.correction
+    if correction is None:
+        raise ValueError("commissioning needs the mpc controller (a predictor)")
+    rows = []
+    for scenario in parts:
+        result = loop.run(scenario, "mpc")
+        row: dict[str, Any] = {"part": scenario.name, "waits_s": result.waits_s,
+                               "spec_met": result.spec_met,
+                               "max_grain_a_um": result.max_grain_a_um}
+        if result.predicted_grain_um is None:
+            row["update"] = "no prediction of the part (a fallback plan): not measured"
+        else:
+            correction.record_prediction(scenario.name, result.predicted_grain_um)
+            update = correction.apply(lab_measurement(result, loop.spec, correction.press_id),
+                                      loop.spec)
+            row["update"] = asdict(update)
+        rows.append(row)
+    return rows
+
+
 @dataclass
 class ProductionPart:
     """One part of a production run under one controller.
@@ -624,20 +725,39 @@ class ProductionPart:
         index: 0-based position in the run.
         thermocouple_at_oven_exit_c: the die thermocouple when the part's billet left the oven.
         result: the part's closed-loop run (its thermocouple at s0..s3, its end dies).
+        correction: the MPC's correction in force when the part was forged
+            (``correction_view``; None for other controllers).
+        measured: the lab measures this part.
+        updates: measurements applied after this part (``Update`` as a dict, or a refusal).
     """
 
     index: int
     thermocouple_at_oven_exit_c: float
     result: ScenarioResult
+    correction: dict[str, Any] | None = None
+    measured: bool = False
+    updates: list[Any] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
-        """JSON-ready row: the thermocouple, the waits, the true field-A maximum, the verdict."""
+        """JSON-ready row of the part.
+
+        The thermocouple, the waits, the true and predicted field-A maximum, the bound, the
+        alarm, the correction in force and the measurements applied after the part.
+        """
         r = self.result
+        sensor = r.sensor or {}
         return {"part": self.index + 1, "scenario": r.scenario.name,
+                "oven_temperature_c": r.scenario.oven_temperature_c,
+                "transport_time_s": r.scenario.transport_time_s,
                 "thermocouple_at_oven_exit_c": self.thermocouple_at_oven_exit_c,
                 "die_thermocouple_c": r.die_thermocouple_c, "waits_s": r.waits_s,
                 "total_wait_s": r.total_wait_s, "max_grain_a_um": r.max_grain_a_um,
                 "predicted_max_grain_a_um": r.predicted_max_grain_a_um,
+                "grain_a_upper_um": sensor.get("grain_a_upper_um"),
+                "alarm": bool(sensor.get("alarm")) or any(d.alarm for d in r.decisions),
+                "limits_um": [d.limit_um for d in r.decisions],
+                "correction": self.correction, "measured": self.measured,
+                "updates": self.updates,
                 "spec_met": r.spec_met, "violating_nodes": r.violating_nodes,
                 "decision_ms": [d.solve_time_ms for d in r.decisions],
                 "fallbacks": sum(d.fallback for d in r.decisions)}
@@ -645,7 +765,8 @@ class ProductionPart:
 
 def run_production(loop: ClosedLoop, production: ProductionRun, controllers: list[str],
                    parts: int | None = None, handling_time_s: float | None = None,
-                   on_part: Callable[[str, ProductionPart], None] | None = None
+                   on_part: Callable[[str, ProductionPart], None] | None = None,
+                   measure_every: int = 0, lab_delay_parts: int = 0
                    ) -> dict[str, Any]:
     """A production run under each controller: the parts one after the other, dies carried.
 
@@ -662,6 +783,10 @@ def run_production(loop: ClosedLoop, production: ProductionRun, controllers: lis
         parts: overrides the number of parts of the run.
         handling_time_s: dies free between two parts (default ``DieSteel.handling_time_s``).
         on_part: called with (controller, part) as soon as a part is forged (progress).
+        measure_every: the lab measures every N-th part (parts N, 2N, ...; 0: none); the
+            MPC's correction (``loop.correction``, updated in place) learns from them.
+        lab_delay_parts: a measurement of part i reaches the controller after part
+            i + delay is forged (metallography takes hours).
 
     Returns:
         ``production`` (its name, parts, preheat), and per controller its parts' rows
@@ -681,14 +806,35 @@ def run_production(loop: ClosedLoop, production: ProductionRun, controllers: lis
                                                 if handling_time_s is None
                                                 else handling_time_s)},
         "controllers": {}}
+    if measure_every < 0 or lab_delay_parts < 0:
+        raise ValueError(f"measure_every {measure_every} and lab_delay_parts "
+                         f"{lab_delay_parts} must be >= 0")
+    report["production"].update(measure_every=measure_every, lab_delay_parts=lab_delay_parts,
+                                press=press_name(loop.press))
     produced: dict[str, list[ProductionPart]] = {}
     for controller in controllers:
         dies = plant.preheated_dies(preheat)
         rows: list[ProductionPart] = []
+        correction = loop.correction if controller == "mpc" else None
+        pending: list[tuple[int, Measurement]] = []  # (applied after part, measurement)
         for i, scenario in enumerate(scenarios):
             start_tc = plant.die_thermocouple_c(dies)
+            view = correction_view(correction, loop.settings.risk)
             result = loop.run(scenario, controller, dies=dies)
-            part = ProductionPart(i, start_tc, result)
+            measured = bool(measure_every) and (i + 1) % measure_every == 0
+            part = ProductionPart(i, start_tc, result, view, measured)
+            if correction is not None:
+                if result.predicted_grain_um is not None:
+                    correction.record_prediction(scenario.name, result.predicted_grain_um)
+                if measured:
+                    pending.append((i + lab_delay_parts,
+                                    lab_measurement(result, loop.spec, correction.press_id)))
+                for due, measurement in [p for p in pending if p[0] <= i]:
+                    pending.remove((due, measurement))
+                    try:
+                        part.updates.append(asdict(correction.apply(measurement, loop.spec)))
+                    except MeasurementError as error:
+                        part.updates.append(f"refused: {error}")
             rows.append(part)
             if on_part is not None:
                 on_part(controller, part)
@@ -698,8 +844,35 @@ def run_production(loop: ClosedLoop, production: ProductionRun, controllers: lis
             "spec_met": sum(p.result.spec_met for p in rows), "parts": len(rows),
             "mean_total_wait_s": float(np.mean([p.result.total_wait_s for p in rows])),
             "results": [p.summary() for p in rows]}
+        if correction is not None:
+            report["controllers"][controller]["restored_after_measurements"] = (
+                restored_after(rows))
+            report["controllers"][controller]["final_correction"] = correction_view(
+                correction, loop.settings.risk)
     report["_parts"] = produced
     return report
+
+
+def press_name(press: PlantVariation | None) -> str:
+    """The name of a press of the variant suite ("nominal" for None, "custom" if none)."""
+    from sim_plant.variation import VARIANTS
+
+    if press is None:
+        return "nominal"
+    return next((name for name, known in VARIANTS.items() if known == press), "custom")
+
+
+def restored_after(parts: list[ProductionPart]) -> int | None:
+    """The fewest measured parts after which every later part met the spec.
+
+    The count of measurements in force when a part was forged (its ``correction``); 0 when
+    every part met it, None when the last part forged still missed it.
+    """
+    if not parts or not parts[-1].result.spec_met:
+        return None
+    missed = [p.correction["measurements"] for p in parts
+              if not p.result.spec_met and p.correction is not None]
+    return max(missed) + 1 if missed else 0
 
 
 _PRODUCTION_CELL = 45  # width of one controller's columns in ``format_production``
@@ -731,6 +904,39 @@ def format_production(report: dict[str, Any]) -> str:
         block = report["controllers"][c]
         lines.append(f"{c}: spec met in {block['spec_met']}/{block['parts']} parts, mean total "
                      f"wait {block['mean_total_wait_s']:.1f} s")
+    if "mpc" in report["controllers"] and run.get("measure_every"):
+        lines.append(format_learning(report))
+    return "\n".join(lines)
+
+
+def format_learning(report: dict[str, Any]) -> str:
+    """The MPC's view of a production run per part: prediction, bound, alarm, correction."""
+    run = report["production"]
+    block = report["controllers"]["mpc"]
+    lines = [f"mpc on press {run['press']}, a part measured every {run['measure_every']} "
+             f"(reaching the controller {run['lab_delay_parts']} part(s) later):",
+             "  part  waits (s)       true A  pred A  bound A  alarm   bias  margin  n  lab"]
+    for r in block["results"]:
+        corr = r["correction"] or {}
+        bound = r["grain_a_upper_um"]
+        lab = ("M" if r["measured"] else " ") + "".join(
+            f" <- {u['workpiece_id'].rsplit(' ', 1)[-1]}: {u['residual_um']:+.1f}"
+            if isinstance(u, dict) else f" {u}" for u in r["updates"])
+        lines.append(f"  {r['part']:>4}  {'/'.join(f'{w:g}' for w in r['waits_s']):<14} "
+                     f"{r['max_grain_a_um']:6.1f}{'' if r['spec_met'] else '!'}"
+                     f"{' ' if r['spec_met'] else ''} {r['predicted_max_grain_a_um']:6.1f}  "
+                     f"{bound if bound is not None else math.nan:7.1f}  "
+                     f"{'ALARM' if r['alarm'] else '-':<5} {corr.get('bias_um', math.nan):+6.1f}"
+                     f"  {corr.get('margin_um', math.nan):6.1f} {corr.get('measurements', 0):>2}"
+                     f"  {lab}")
+    lines.append("  true A / pred A: the largest grain size (um) in field A, true (! = above "
+                 "the limit) and as the MPC planned it; bound: the soft sensor's calibrated "
+                 "bound; bias, margin, n: the correction in force (n measured parts); M: the "
+                 "lab measures the part; <- part: residual of a measurement applied after it")
+    restored = block.get("restored_after_measurements")
+    lines.append("  the spec held for every part after "
+                 + (f"{restored} measured part(s)" if restored is not None
+                    else "no number of measured parts (the last part missed it)"))
     return "\n".join(lines)
 
 

@@ -59,6 +59,7 @@ import numpy.typing as npt
 from scipy.optimize import dual_annealing
 
 from deepforge_ros import layout
+from deepforge_ros.control.correction import ALARM_RISK_FACTOR, RISK_RANGE, GrainCorrection
 from deepforge_ros.ir import observable_contours_of_states
 from deepforge_ros.model.inference import decision_contours, decision_rows
 from deepforge_ros.spec import PartSpec, load_spec
@@ -177,6 +178,12 @@ class MPCSettings:
         fallback_wait_s: the wait applied when no valid plan can be made (the nominal recipe).
         upsetting_times_s: the press's planned upsetting time per stroke (known recipe).
         use_margin: plan against limit - margin (True) or the bare limit.
+        risk: the chance constraint's risk alpha: plans keep P(largest grain size in field A
+            > limit) <= alpha under the run-to-run correction's predictive law
+            (``control.correction``); the margin is its (1 - alpha) quantile. None: the spec's
+            fixed ``safety_margin_um`` (with ``use_margin``), as before the correction existed.
+        alarm_risk_factor: a mismatch alarm of the soft sensor on this workpiece plans at
+            risk x this factor (a wider margin), the reason in the plan's status.
         seed: seed of dual annealing.
         maxiter, maxfun, initial_temp, visit, accept: dual annealing (paper's values).
     """
@@ -189,6 +196,8 @@ class MPCSettings:
     fallback_wait_s: float = 10.0
     upsetting_times_s: tuple[float, float, float] = (0.1, 0.1, 0.1)
     use_margin: bool = True
+    risk: float | None = 0.1
+    alarm_risk_factor: float = ALARM_RISK_FACTOR
     seed: int = 0
     maxiter: int = 300
     maxfun: int = 10_000_000
@@ -213,6 +222,11 @@ class MPCSettings:
             raise ValueError(f"fallback_wait_s {self.fallback_wait_s} outside the bounds")
         if any(not layout.UPSETTING_TIME_S.contains(t) for t in self.upsetting_times_s):
             raise ValueError(f"upsetting_times_s {self.upsetting_times_s} outside Table 1")
+        lo, hi = RISK_RANGE
+        if self.risk is not None and not (math.isfinite(self.risk) and lo <= self.risk <= hi):
+            raise ValueError(f"risk {self.risk} must lie in [{lo:g}, {hi:g}] (or None)")
+        if not (0.0 < self.alarm_risk_factor <= 1.0):
+            raise ValueError(f"alarm_risk_factor {self.alarm_risk_factor} must be in (0, 1]")
 
     @property
     def grid(self) -> FloatArray:
@@ -224,7 +238,7 @@ class MPCSettings:
 
     @property
     def limit_um(self) -> float:
-        """The grain-size limit (µm) the plans are held to: limit - margin with ``use_margin``."""
+        """The fixed-margin limit (µm, ``risk`` None): limit - margin with ``use_margin``."""
         return self.spec.grain_size_limit_um - (self.spec.safety_margin_um if self.use_margin
                                                 else 0.0)
 
@@ -274,6 +288,9 @@ class Plan:
     status: str
     fallback: bool = False
     evaluations: int = 0
+    limit_um: float = math.nan  # the predicted largest grain size in A the plan was held to
+    risk: float | None = None  # the risk it was planned at (None: the fixed margin)
+    alarm: str = ""  # the soft sensor's mismatch alarm on this workpiece, if any
     final_state: Callable[[], npt.NDArray[np.float32]] | None = field(
         default=None, repr=False, compare=False)
 
@@ -292,10 +309,23 @@ class WaitTimeMPC:
     """The controller: ``plan(history) -> Plan``."""
 
     def __init__(self, predictor: Predictor, settings: MPCSettings | None = None,
-                 contour_from_state: ContourFn = observed_contour) -> None:
+                 contour_from_state: ContourFn = observed_contour,
+                 correction: GrainCorrection | None = None) -> None:
+        """Build the controller.
+
+        Args:
+            predictor: the soft sensor (a ``FactorizedPredictor`` gets the exact shortcuts).
+            settings: the controller's settings (default ``MPCSettings()``).
+            contour_from_state: the contour a predicted state feeds the next prediction.
+            correction: the press's run-to-run correction (``control.correction``), whose
+                predictive law sets the margin of a plan with ``settings.risk``; it may be
+                replaced or updated between decisions. Default: the prior (no measured part).
+        """
         self.predictor = predictor
         self.settings = settings or MPCSettings()
         self.contour_from_state = contour_from_state
+        self.correction = correction if correction is not None else GrainCorrection()
+        self._plan_limit = self.settings.limit_um
         self._model: FactorizedPredictor = (predictor if isinstance(predictor, FactorizedPredictor)
                                             else PredictOnly(predictor))
         self._derived_from: MPCSettings | None = None
@@ -323,9 +353,11 @@ class WaitTimeMPC:
         self._derive()
         try:
             contours, note = self._checked_contours(history)
+            limit, risk, alarm, why = self._limit_for(history)
+            self._plan_limit = limit
             plan = self._optimize(history, contours)
-            if note:
-                plan.status = f"{plan.status}; {note}"
+            plan.limit_um, plan.risk, plan.alarm = limit, risk, alarm
+            plan.status = "; ".join(part for part in (plan.status, why, note) if part)
         except Exception as error:  # noqa: BLE001 - the press must get a plan, whatever failed
             plan = self.fallback_plan(history.k if 1 <= history.k <= N else 1,
                                       f"{type(error).__name__}: {error}")
@@ -352,14 +384,68 @@ class WaitTimeMPC:
                     status=f"fallback: {reason}", fallback=True)
 
     def evaluate(self, history: History, waits: Sequence[float]) -> Plan:
-        """Predict the outcome of given remaining waits (no optimization)."""
+        """Predict the outcome of given remaining waits (no optimization).
+
+        Its violations count the nodes above the limit a plan would be held to now.
+        """
         self._derive()
         contours, _ = self._checked_contours(history)
+        self._plan_limit = self._limit_for(history)[0]
         remaining = np.asarray(waits, dtype=np.float64)[None]
         finals, predicted = self._rollout(history, contours, remaining)
         final = finals[0]
         return self._make_plan(history.k, remaining[0], self._field_a_grain(final),
                                lambda: final, [p[0] for p in predicted], "evaluated", 1)
+
+    # ------------------------------------------------------------------ risk
+    def _limit_for(self, history: History) -> tuple[float, float | None, str, str]:
+        """The largest predicted grain size in field A a plan may reach, and why.
+
+        With ``settings.risk`` it is limit - margin(risk) of the correction's predictive law,
+        at risk x ``alarm_risk_factor`` when the soft sensor's mismatch alarm is raised on this
+        workpiece; without, the fixed margin.
+
+        Returns:
+            (limit, risk used or None, the alarm or "", a one-line reason for the status).
+        """
+        s = self.settings
+        if s.risk is None:
+            return s.limit_um, None, "", ""
+        alarm = self.mismatch(history)
+        risk = s.risk * s.alarm_risk_factor if alarm else s.risk
+        risk = max(risk, RISK_RANGE[0])
+        spec_limit = s.spec.grain_size_limit_um
+        margin = self.correction.margin_um(risk)
+        why = (f"P(A > {spec_limit:g} um) <= {risk:g}: held to {spec_limit - margin:.1f} um "
+               f"(margin {margin:.1f} um; {self.correction.describe()})")
+        if alarm:
+            why = f"{alarm}: risk {s.risk:g} -> {risk:g}; {why}"
+        return spec_limit - margin, risk, alarm, why
+
+    def mismatch(self, history: History) -> str:
+        """The soft sensor's mismatch alarm on the measured contours so far ("" when none).
+
+        Each measured s_j (j = 1..k-1) is checked against the next contour predicted with y_j
+        from s0..s_(j-1), as the graph's estimator checks it; a predictor without uncertainty
+        raises no alarm.
+        """
+        predictor: Any = self.predictor
+        if not getattr(predictor, "has_uncertainty", False):
+            return ""
+        from deepforge_ros.model.inference import decision_inputs
+
+        contours = history.contours_c
+        rows = self._rows(history, np.zeros((1, N - history.k + 1)))[0]
+        for j in range(1, history.k):
+            if contours[j] is None or any(c is None for c in contours[:j]):
+                continue
+            c, r = decision_inputs(j, [np.asarray(x) for x in contours[:j]], rows)
+            estimate = predictor.estimate(c[None], r[None])
+            statistic = float(predictor.consistency(np.asarray(contours[j]), estimate))
+            threshold = float(predictor.alarm_threshold(j))
+            if statistic > threshold:
+                return f"mismatch alarm on s{j} ({statistic:.2f} > {threshold:.2f})"
+        return ""
 
     # ------------------------------------------------------------------ checks
     def _checked_contours(self, history: History
@@ -488,7 +574,7 @@ class WaitTimeMPC:
         # The last stroke: only the grain size in field A, no contour.
         waits, parent = expand(waits)
         grain = self._level(history, N, seq, waits, parent, self._grain_outputs)
-        violations = np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
+        violations = np.count_nonzero(grain > self._plan_limit, axis=1).astype(np.float64)
         best = self._best(waits, violations)
         path = [level[best // (len(waits) // len(level))] for level in tree]
         return waits, violations, best, grain[best], path
@@ -584,7 +670,7 @@ class WaitTimeMPC:
             batch, parent = children(families)
             grain = self._level(history, N, prefix_contours(n - 1, families),
                                 waits[batch], parent, self._grain_outputs)
-            violations[batch] = np.count_nonzero(grain > self.settings.limit_um, axis=1)
+            violations[batch] = np.count_nonzero(grain > self._plan_limit, axis=1)
             evaluations += len(batch)
             done = np.flatnonzero(~np.isnan(violations))
             candidate = int(done[self._best(waits[done], violations[done])])
@@ -645,7 +731,7 @@ class WaitTimeMPC:
                 ``grain_a``).
         """
         if violations is None:
-            violations = float(np.count_nonzero(grain_a > self.settings.limit_um))
+            violations = float(np.count_nonzero(grain_a > self._plan_limit))
         wait_cost = float(self._wait_cost(waits))
         return Plan(stroke_index=k, wait_times_s=[float(w) for w in waits],
                     predicted_contours_c=contours,
@@ -692,7 +778,7 @@ class WaitTimeMPC:
             if key not in cache:
                 grain, _ = self._rollout(history, contours, np.array([key]),
                                          self._grain_outputs)
-                violations[key] = float(np.count_nonzero(grain[0] > s.limit_um))
+                violations[key] = float(np.count_nonzero(grain[0] > self._plan_limit))
                 cache[key] = violations[key] + float(self._wait_cost(np.array(key)))
             return cache[key]
 
