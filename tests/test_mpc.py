@@ -83,21 +83,25 @@ def test_prefixes_are_predicted_once_per_level() -> None:
         float(plan.predicted_final[layout.GRAIN_SIZE][SPEC.mask].max()), abs=1e-4)
 
 
+@pytest.mark.parametrize("risk", [None, 0.1])
 @pytest.mark.parametrize("k", [1, 2, 3])
 @pytest.mark.parametrize("limit_um", [35.0, 29.0, 27.0, 20.0])
 def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float,
+                                                       risk: float | None,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """Branch and bound on the wait cost gives the exhaustive search's plan (waits, cost, final
     state, predicted contours), from the spec met with the shortest waits (35 um), through
     longer last waits (29, 27), to met by no candidate (20); it predicts each prefix at most
-    once, and where the spec can be met it evaluates far fewer candidates."""
+    once, and where the spec can be met with the fixed margin it evaluates far fewer
+    candidates. With a risk each candidate's margin depends on its total wait: the same
+    equality."""
     spec = PartSpec(rows=(1, 18), cols=(0, 10), grain_size_limit_um=limit_um,
                     safety_margin_um=1.0, wait_cost_weight=0.3)
     monkeypatch.setattr(mpc_module, "BOUNDED_MIN_CANDIDATES", 1)  # decisions 2, 3 bounded too
     counting = AnalyticPredictor()
-    bounded = WaitTimeMPC(counting, MPCSettings(spec=spec)).plan(history(k))
+    bounded = WaitTimeMPC(counting, MPCSettings(spec=spec, risk=risk)).plan(history(k))
     full = WaitTimeMPC(AnalyticPredictor(),
-                       MPCSettings(spec=spec, grid_pruning=False)).plan(history(k))
+                       MPCSettings(spec=spec, grid_pruning=False, risk=risk)).plan(history(k))
     assert not bounded.fallback and not full.fallback, bounded.status
     assert sum(counting.calls) == bounded.evaluations <= full.evaluations
     assert bounded.wait_times_s == full.wait_times_s
@@ -107,8 +111,9 @@ def test_bounded_grid_search_equals_the_exhaustive_one(k: int, limit_um: float,
     np.testing.assert_array_equal(bounded.predicted_final, full.predicted_final)
     for p, q in zip(bounded.predicted_contours_c, full.predicted_contours_c, strict=True):
         np.testing.assert_array_equal(p, q)
-    assert (bounded.violations > 0) == (limit_um == 20.0)
-    if bounded.violations == 0 and k == 1:
+    if risk is None:  # with a risk the margin grows with the last wait: 27 um may be unsafe
+        assert (bounded.violations > 0) == (limit_um == 20.0)
+    if bounded.violations == 0 and k == 1 and risk is None:
         assert bounded.evaluations < full.evaluations / 4, bounded.status
 
 
@@ -226,7 +231,8 @@ def test_grid_decisions_equal_the_torch_reference(paper_histories: list[History]
         a, b = fast.plan(h), reference.plan(h)
         assert not a.fallback and not b.fallback, (a.status, b.status)
         assert a.wait_times_s == b.wait_times_s, h
-        assert a.cost == b.cost and a.violations == b.violations
+        # An unsafe plan's cost holds its exceedance probability: float rounding of the paths.
+        assert a.cost == pytest.approx(b.cost, abs=1e-5) and a.violations == b.violations
         assert a.max_grain_size_um == pytest.approx(b.max_grain_size_um, abs=1e-4)
         assert a.predicted_final is not None and b.predicted_final is not None
         np.testing.assert_allclose(a.predicted_final, b.predicted_final, rtol=1e-6, atol=1e-4)
@@ -239,7 +245,8 @@ def test_grid_decisions_equal_the_torch_reference(paper_histories: list[History]
     ref_waits, ref_violations, ref_best, _, _ = reference._rollout_tree(paper_histories[0],
                                                                         contours)
     assert np.array_equal(waits, ref_waits) and best == ref_best
-    assert np.array_equal(violations, ref_violations)
+    np.testing.assert_allclose(violations, ref_violations, rtol=0, atol=1e-5)
+    assert np.array_equal(violations == 0, ref_violations == 0)
 
 
 @pytest.mark.usefixtures("one_torch_thread")

@@ -682,7 +682,8 @@ def correction_view(correction: GrainCorrection | None,
     """The correction in force: its bias, spread, evidence and the margin at ``risk``."""
     if correction is None:
         return None
-    return {"bias_um": correction.mean_um, "spread_um": correction.spread_um,
+    return {"bias_um": correction.mean_um, "slope_um": correction.slope_um,
+            "spread_um": correction.spread_um,
             "measurements": correction.measurements,
             "margin_um": correction.margin_um(risk) if risk is not None else math.nan}
 
@@ -709,7 +710,8 @@ def commission(loop: ClosedLoop, parts: list[Scenario]) -> list[dict[str, Any]]:
         if result.predicted_grain_um is None:
             row["update"] = "no prediction of the part (a fallback plan): not measured"
         else:
-            correction.record_prediction(scenario.name, result.predicted_grain_um)
+            correction.record_prediction(scenario.name, result.predicted_grain_um,
+                                         result.waits_s[-1])
             update = correction.apply(lab_measurement(result, loop.spec, correction.press_id),
                                       loop.spec)
             row["update"] = asdict(update)
@@ -825,7 +827,8 @@ def run_production(loop: ClosedLoop, production: ProductionRun, controllers: lis
             part = ProductionPart(i, start_tc, result, view, measured)
             if correction is not None:
                 if result.predicted_grain_um is not None:
-                    correction.record_prediction(scenario.name, result.predicted_grain_um)
+                    correction.record_prediction(scenario.name, result.predicted_grain_um,
+                                                 result.waits_s[-1])
                 if measured:
                     pending.append((i + lab_delay_parts,
                                     lab_measurement(result, loop.spec, correction.press_id)))

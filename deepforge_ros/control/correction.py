@@ -8,28 +8,35 @@ hours later and for some parts only. This module learns that bias, per press, an
 the margin the MPC plans with.
 
 The model. The residual of a part, r = (largest measured grain size in field A) - (largest
-predicted at the same nodes), is
+predicted at the same nodes), is linear in the part's last wait w = wt_3 (s), the wait between
+the last stroke and the quench:
 
-    r = b + e,    e ~ N(0, sigma^2),
+    r = b0 + b1 (w - W_REF) / W_SCALE + e,    e ~ N(0, sigma^2),
 
-with b the press's bias and sigma the spread of the model's error from part to part on that
-press. Both are unknown: b | sigma^2 ~ N(m, sigma^2 / kappa) and sigma^2 ~ scaled inverse
-chi-square(nu, s^2) (the conjugate normal-inverse-gamma prior). A measured residual updates
-(m, kappa, nu, s^2) exactly (``GrainCorrection.apply``); the predictive law of the next part's
-residual is Student-t with nu degrees of freedom, location m and scale s sqrt(1 + 1/kappa).
+b0 the press's bias at the nominal last wait W_REF, b1 how the bias changes with it (on a press
+whose grain growth differs from the plant's, the grains grow after the last recrystallization
+for as long as that wait lasts: the longer, the further beyond the prediction), sigma the
+spread of the model's error from part to part. All are
+unknown: beta = (b0, b1) | sigma^2 ~ N(m, sigma^2 V) and sigma^2 ~ scaled inverse chi-square
+(nu, s^2), the conjugate normal-inverse-gamma prior of Bayesian linear regression. A measured
+residual updates (m, V, nu, s^2) exactly (``GrainCorrection.apply``); the predictive law of a
+part with features x = (1, (w - W_REF) / W_SCALE) is Student-t with nu degrees of freedom,
+location x'm and scale s sqrt(1 + x'Vx).
 
 Drift. Dies warm up, wear, get replaced: the bias moves. Every part forged (its prediction
-recorded) discounts the evidence, kappa and nu times ``forgetting_per_part`` (never below the
-prior's counts), so old parts weigh less and the margin grows again while nothing is measured.
+recorded) moves the evidence toward the prior's: the precision V^-1 and nu become
+lambda x themselves + (1 - lambda) x the prior's (``forgetting_per_part`` lambda; stabilized
+forgetting), so old parts weigh less and the margin grows back toward the prior's while
+nothing is measured, and never beyond it.
 
-The margin. For a risk alpha the MPC plans against limit - margin(alpha) with
+The margin. For a risk alpha the MPC holds a plan with last wait w to a predicted largest
+grain size in A of at most limit - margin(alpha, w), with
 
-    margin(alpha) = m + t_nu(1 - alpha) * s * sqrt(1 + 1/kappa),
+    margin(alpha, w) = x'm + t_nu(1 - alpha) * s * sqrt(1 + x'Vx),
 
-so that P(true largest grain size in A > limit) <= alpha under the predictive law for any plan
-whose predicted largest grain size in A is at most limit - margin(alpha): the chance
-constraint P(any node of A above the limit) <= alpha as one deterministic constraint, which the
-MPC's exact grid search keeps exact.
+so that P(true largest grain size in A > limit) <= alpha under the predictive law: the chance
+constraint P(any node of A above the limit) <= alpha as one deterministic constraint per
+candidate, which the MPC's exact grid search keeps exact.
 
 The prior (``CorrectionSettings``) is the trained plant as measured: on 300 held-out nominal
 cycles the decision-time error of the largest grain size in A, near the limit, has mean -0.005
@@ -70,6 +77,8 @@ PREDICTIONS_KEPT = 2000  # parts whose prediction is kept for a late measurement
 MEASURED_KEPT = 2000  # workpiece ids of applied measurements (a repeat is refused)
 LOG_KEPT = 200  # updates kept in the state file's log
 ALARM_RISK_FACTOR = 0.1  # the mismatch alarm plans at risk x this factor
+W_REF_S = 10.0  # the last wait (s) at which b0 is the bias: the nominal recipe's
+W_SCALE_S = 10.0  # the last wait (s) per unit of the slope feature
 
 
 class MeasurementError(ValueError):
@@ -197,6 +206,8 @@ class CorrectionSettings:
             it sets kappa_0 = (residual sd / bias sd)^2.
         prior_residual_sd_um: prior part-to-part spread s_0 of the model's error (1.50 um on
             the trained plant near the limit).
+        prior_slope_sd_um: prior spread of b1, the bias's change per ``W_SCALE_S`` of last
+            wait (its prior mean is 0).
         prior_count: nu_0, how many parts the prior's spread is worth.
         forgetting_per_part: lambda, the evidence kept per part forged (0.98: a part 35 parts
             ago weighs half).
@@ -204,6 +215,7 @@ class CorrectionSettings:
 
     prior_bias_um: float = 0.0
     prior_bias_sd_um: float = 1.0
+    prior_slope_sd_um: float = 1.0
     prior_residual_sd_um: float = 1.5
     prior_count: float = 10.0
     forgetting_per_part: float = 0.98
@@ -211,6 +223,8 @@ class CorrectionSettings:
     def __post_init__(self) -> None:
         checks = (("prior_bias_um", abs(self.prior_bias_um) <= 100.0, "within +-100 um"),
                   ("prior_bias_sd_um", 0.0 < self.prior_bias_sd_um <= 100.0, "in (0, 100] um"),
+                  ("prior_slope_sd_um", 0.0 < self.prior_slope_sd_um <= 100.0,
+                   "in (0, 100] um"),
                   ("prior_residual_sd_um", 0.0 < self.prior_residual_sd_um <= 100.0,
                    "in (0, 100] um"),
                   ("prior_count", 1.0 <= self.prior_count <= 1.0e4, "in [1, 1e4]"),
@@ -222,9 +236,16 @@ class CorrectionSettings:
                 raise ValueError(f"correction {name} = {value} must be {text}")
 
     @property
-    def prior_kappa(self) -> float:
-        """kappa_0: the prior mean's weight in parts."""
-        return (self.prior_residual_sd_um / self.prior_bias_sd_um) ** 2
+    def prior_precision(self) -> npt.NDArray[np.float64]:
+        """V_0^-1: the prior coefficients' weight in parts, (sigma / prior sd)^2 each."""
+        sd = np.array([self.prior_bias_sd_um, self.prior_slope_sd_um])
+        return np.diag((self.prior_residual_sd_um / sd) ** 2)
+
+
+def features(last_wait_s: float | npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Features (1, (w - W_REF_S) / W_SCALE_S) of last waits w: (..., 2)."""
+    w = np.asarray(last_wait_s, dtype=np.float64)
+    return np.stack([np.ones_like(w), (w - W_REF_S) / W_SCALE_S], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -235,9 +256,11 @@ class Update:
     residual_um: float
     measured_max_um: float
     predicted_max_um: float
+    last_wait_s: float
     nodes: int
     bias_before_um: float
     bias_um: float
+    slope_um: float
     spread_um: float
     measurements: int
     received_at_ns: int
@@ -248,31 +271,34 @@ class Update:
 class GrainCorrection:
     """The correction of one press: its posterior, the predictions awaiting measurement.
 
-    Use: ``record_prediction`` for every part forged (the soft sensor's final estimate),
-    ``apply`` for every measurement that arrives, ``margin_um`` at every decision.
+    Use: ``record_prediction`` for every part forged (the prediction its measurement will be
+    compared with, and its last wait), ``apply`` for every measurement that arrives,
+    ``margin_um`` / ``margins_um`` at every decision.
     """
 
     press_id: str = "press"
     settings: CorrectionSettings = field(default_factory=CorrectionSettings)
-    mean_um: float = math.nan  # m
-    kappa: float = math.nan
+    coef_um: list[float] = field(default_factory=list)  # m = (b0, b1)
+    precision: list[list[float]] = field(default_factory=list)  # V^-1 (2, 2)
     nu: float = math.nan
     scale2_um2: float = math.nan  # s^2
     measurements: int = 0
     parts_recorded: int = 0
-    predictions: dict[str, list[float]] = field(default_factory=dict)  # id -> (231,) grain
+    # workpiece id -> (231,) predicted final grain sizes and the part's last wait as the last
+    # entry
+    predictions: dict[str, list[float]] = field(default_factory=dict)
     measured: list[str] = field(default_factory=list)
     log: list[Update] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if math.isnan(self.mean_um):
+        if not self.coef_um:
             self.reset()
 
     def reset(self) -> None:
         """Back to the prior (the predictions awaiting measurement are kept)."""
         s = self.settings
-        self.mean_um = s.prior_bias_um
-        self.kappa = s.prior_kappa
+        self.coef_um = [s.prior_bias_um, 0.0]
+        self.precision = s.prior_precision.tolist()
         self.nu = s.prior_count
         self.scale2_um2 = s.prior_residual_sd_um ** 2
         self.measurements = 0
@@ -281,53 +307,99 @@ class GrainCorrection:
 
     # ------------------------------------------------------------------ queries
     @property
+    def mean_um(self) -> float:
+        """b0: the bias at the reference last wait ``W_REF_S`` (um)."""
+        return float(self.coef_um[0])
+
+    @property
+    def slope_um(self) -> float:
+        """b1: the bias's change per ``W_SCALE_S`` of last wait (um)."""
+        return float(self.coef_um[1])
+
+    def _scales(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """The predictive scales s sqrt(1 + x'Vx) of features x (..., 2)."""
+        cov = np.linalg.inv(np.asarray(self.precision))
+        quad = np.einsum("...i,ij,...j->...", x, cov, x)
+        return np.sqrt(self.scale2_um2 * (1.0 + quad))
+
+    @property
     def spread_um(self) -> float:
-        """The predictive scale of the next part's residual, s sqrt(1 + 1/kappa) (um)."""
-        return math.sqrt(self.scale2_um2 * (1.0 + 1.0 / self.kappa))
+        """The predictive scale of a part's residual at the reference last wait (um)."""
+        return float(self._scales(features(W_REF_S)))
 
-    def margin_um(self, risk: float) -> float:
-        """The margin below the limit that holds P(largest grain in A > limit) <= ``risk``.
+    def margins_um(self, risk: float, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The margins below the limit that hold P(largest grain in A > limit) <= ``risk``.
 
-        It is the (1 - risk) quantile of the predictive Student-t law of the residual.
+        The (1 - risk) quantile of the predictive Student-t law of the residual of a part with
+        each last wait (any shape; the result has its shape).
         """
         low, high = RISK_RANGE
         if not (math.isfinite(risk) and low <= risk <= high):
             raise ValueError(f"risk {risk} must lie in [{low:g}, {high:g}]")
-        return float(self.mean_um + student_t.ppf(1.0 - risk, self.nu) * self.spread_um)
+        x = features(last_wait_s)
+        return np.asarray(x @ np.asarray(self.coef_um)
+                          + student_t.ppf(1.0 - risk, self.nu) * self._scales(x))
+
+    def exceedance_probability(self, predicted_max_um: npt.ArrayLike, last_wait_s: npt.ArrayLike,
+                               limit_um: float) -> npt.NDArray[np.float64]:
+        """P(true largest grain in A > limit) of parts predicted at ``predicted_max_um``.
+
+        Under the predictive law of their residual, each with its last wait (broadcast).
+        """
+        x = features(last_wait_s)
+        loc = np.asarray(predicted_max_um, dtype=np.float64) + x @ np.asarray(self.coef_um)
+        return np.asarray(student_t.sf((limit_um - loc) / self._scales(x), self.nu))
+
+    def margin_um(self, risk: float, last_wait_s: float = W_REF_S) -> float:
+        """``margins_um`` of one last wait (default: the reference wait)."""
+        return float(self.margins_um(risk, last_wait_s))
 
     def describe(self) -> str:
-        """One line: the bias, its spread and the evidence behind it."""
-        return (f"bias {self.mean_um:+.2f} um, spread {self.spread_um:.2f} um, "
-                f"{self.measurements} measured part(s) on {self.press_id}")
+        """One line: the bias, its slope and spread and the evidence behind it."""
+        return (f"bias {self.mean_um:+.2f} um at {W_REF_S:g} s of waits, "
+                f"{self.slope_um:+.2f} um per {W_SCALE_S:g} s more, spread "
+                f"{self.spread_um:.2f} um, {self.measurements} measured part(s) on "
+                f"{self.press_id}")
 
     # ------------------------------------------------------------------ updates
-    def record_prediction(self, workpiece_id: str,
-                          grain_size_um: npt.ArrayLike) -> None:
+    def record_prediction(self, workpiece_id: str, grain_size_um: npt.ArrayLike,
+                          last_wait_s: float) -> None:
         """Keep a forged part's predicted final grain-size field (21, 11) for its measurement.
 
-        Recording a new part discounts the evidence by ``forgetting_per_part`` (module
-        docstring). Recording the same part again replaces its prediction without discounting.
+        Recording a new part forgets a little (module docstring). Recording the same part
+        again replaces its prediction and forgets nothing.
+
+        Args:
+            workpiece_id: the part.
+            grain_size_um: the predicted final grain-size field (21, 11), um.
+            last_wait_s: the part's last wait wt_3 as applied (s).
 
         Raises:
-            ValueError: not a finite (21, 11) field.
+            ValueError: not a finite (21, 11) field, or a last wait that is not a time.
         """
         grain = np.asarray(grain_size_um, dtype=np.float64)
         if grain.shape != (layout.N_ROWS, layout.N_COLS) or not np.isfinite(grain).all():
             raise ValueError(f"{workpiece_id}: predicted grain size must be a finite "
                              f"({layout.N_ROWS}, {layout.N_COLS}) field, got {grain.shape}")
+        if not (math.isfinite(last_wait_s) and 0.0 <= last_wait_s <= 1.0e4):
+            raise ValueError(f"{workpiece_id}: last wait {last_wait_s} s is not a time")
         if workpiece_id not in self.predictions:
             self.parts_recorded += 1
             lam = self.settings.forgetting_per_part
-            self.kappa = max(self.settings.prior_kappa, self.kappa * lam)
-            self.nu = max(self.settings.prior_count, self.nu * lam)
+            prior = self.settings.prior_precision
+            self.precision = (lam * np.asarray(self.precision) + (1.0 - lam) * prior).tolist()
+            self.nu = lam * self.nu + (1.0 - lam) * self.settings.prior_count
         self.predictions.pop(workpiece_id, None)
-        self.predictions[workpiece_id] = [float(v) for v in grain.reshape(-1)]
+        self.predictions[workpiece_id] = [*(float(v) for v in grain.reshape(-1)),
+                                          float(last_wait_s)]
         while len(self.predictions) > PREDICTIONS_KEPT:
             del self.predictions[next(iter(self.predictions))]
 
-    def residual(self, measurement: Measurement, spec: PartSpec) -> tuple[float, float, float,
-                                                                          int]:
-        """(residual, measured max, predicted max, nodes) of a measurement in field A.
+    def residual(self, measurement: Measurement, spec: PartSpec
+                 ) -> tuple[float, float, float, float, int]:
+        """(residual, measured max, predicted max, last wait, nodes) of a measurement.
+
+        Over the measured nodes that lie in field A.
 
         Raises:
             MeasurementError: invalid, no prediction of the part kept, or no node in field A.
@@ -336,8 +408,8 @@ class GrainCorrection:
         if m.press_id and m.press_id != self.press_id:
             raise MeasurementError(f"{m.workpiece_id}: measured on press {m.press_id!r}, "
                                    f"this correction is {self.press_id!r}'s")
-        predicted = self.predictions.get(m.workpiece_id)
-        if predicted is None:
+        kept = self.predictions.get(m.workpiece_id)
+        if kept is None:
             raise MeasurementError(f"{m.workpiece_id}: no prediction of this part is kept "
                                    "(unknown part, or older than the last "
                                    f"{PREDICTIONS_KEPT} parts)")
@@ -345,10 +417,11 @@ class GrainCorrection:
         inside = [i for i, (r, c) in enumerate(zip(m.rows, m.cols, strict=True)) if mask[r, c]]
         if not inside:
             raise MeasurementError(f"{m.workpiece_id}: no measured node lies in field A")
-        field_pred = np.asarray(predicted).reshape(layout.N_ROWS, layout.N_COLS)
+        field_pred = np.asarray(kept[:-1]).reshape(layout.N_ROWS, layout.N_COLS)
         measured_max = max(m.grain_size_um[i] for i in inside)
         predicted_max = max(float(field_pred[m.rows[i], m.cols[i]]) for i in inside)
-        return measured_max - predicted_max, measured_max, predicted_max, len(inside)
+        return (measured_max - predicted_max, measured_max, predicted_max, kept[-1],
+                len(inside))
 
     def apply(self, measurement: Measurement, spec: PartSpec,
               received_at_ns: int | None = None) -> Update:
@@ -361,18 +434,23 @@ class GrainCorrection:
         if measurement.workpiece_id in self.measured:
             raise MeasurementError(f"{measurement.workpiece_id}: a measurement of this part "
                                    "was applied already")
-        r, measured_max, predicted_max, nodes = self.residual(measurement, spec)
+        r, measured_max, predicted_max, wait, nodes = self.residual(measurement, spec)
         before = self.mean_um
-        kappa, nu = self.kappa, self.nu
-        self.scale2_um2 = (nu * self.scale2_um2
-                           + kappa / (kappa + 1.0) * (r - self.mean_um) ** 2) / (nu + 1.0)
-        self.mean_um = (kappa * self.mean_um + r) / (kappa + 1.0)
-        self.kappa, self.nu = kappa + 1.0, nu + 1.0
+        x = features(wait)
+        precision = np.asarray(self.precision)
+        coef = np.asarray(self.coef_um)
+        innovation = r - float(x @ coef)
+        gain = 1.0 + float(x @ np.linalg.solve(precision, x))  # 1 + x'Vx
+        new_precision = precision + np.outer(x, x)
+        self.coef_um = np.linalg.solve(new_precision, precision @ coef + x * r).tolist()
+        self.precision = new_precision.tolist()
+        self.scale2_um2 = (self.nu * self.scale2_um2 + innovation ** 2 / gain) / (self.nu + 1.0)
+        self.nu += 1.0
         self.measurements += 1
         self.measured.append(measurement.workpiece_id)
         del self.measured[:-MEASURED_KEPT]
-        update = Update(measurement.workpiece_id, r, measured_max, predicted_max, nodes, before,
-                        self.mean_um, self.spread_um, self.measurements,
+        update = Update(measurement.workpiece_id, r, measured_max, predicted_max, wait, nodes,
+                        before, self.mean_um, self.slope_um, self.spread_um, self.measurements,
                         time.time_ns() if received_at_ns is None else received_at_ns,
                         measurement.method)
         self.log.append(update)
@@ -384,8 +462,8 @@ class GrainCorrection:
         """The state as a JSON-ready document (``from_json`` reads it back)."""
         return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "press_id": self.press_id,
                 "settings": asdict(self.settings),
-                "posterior": {"mean_um": self.mean_um, "kappa": self.kappa, "nu": self.nu,
-                              "scale2_um2": self.scale2_um2},
+                "posterior": {"coef_um": self.coef_um, "precision": self.precision,
+                              "nu": self.nu, "scale2_um2": self.scale2_um2},
                 "measurements": self.measurements, "parts_recorded": self.parts_recorded,
                 "measured": self.measured, "predictions": self.predictions,
                 "log": [asdict(u) for u in self.log]}
@@ -403,18 +481,24 @@ class GrainCorrection:
                                           "file")
             settings = CorrectionSettings(**doc["settings"])
             post = doc["posterior"]
-            values = [float(post[k]) for k in ("mean_um", "kappa", "nu", "scale2_um2")]
-            if not all(math.isfinite(v) for v in values) or min(values[1:]) <= 0.0:
-                raise CorrectionFileError(f"{where}: posterior {post} is not finite and "
-                                          "positive")
+            coef = np.asarray(post["coef_um"], dtype=np.float64)
+            precision = np.asarray(post["precision"], dtype=np.float64)
+            nu, scale2 = float(post["nu"]), float(post["scale2_um2"])
+            if (coef.shape != (2,) or precision.shape != (2, 2)
+                    or not np.isfinite([*coef, *precision.ravel(), nu, scale2]).all()
+                    or nu <= 0.0 or scale2 <= 0.0 or not np.allclose(precision, precision.T)
+                    or np.linalg.eigvalsh(precision).min() <= 0.0):
+                raise CorrectionFileError(f"{where}: posterior {post} is not a finite, "
+                                          "positive definite one")
             predictions = {str(k): [float(x) for x in v]
                            for k, v in doc["predictions"].items()}
-            if any(len(v) != layout.N_ROWS * layout.N_COLS or not all(map(math.isfinite, v))
+            if any(len(v) != layout.N_ROWS * layout.N_COLS + 1 or not all(map(math.isfinite, v))
                    for v in predictions.values()):
                 raise CorrectionFileError(f"{where}: a kept prediction is not a finite "
-                                          f"{layout.N_ROWS} x {layout.N_COLS} field")
-            state = cls(press_id=str(doc["press_id"]), settings=settings, mean_um=values[0],
-                        kappa=values[1], nu=values[2], scale2_um2=values[3],
+                                          f"{layout.N_ROWS} x {layout.N_COLS} field and wait")
+            state = cls(press_id=str(doc["press_id"]), settings=settings,
+                        coef_um=coef.tolist(), precision=precision.tolist(), nu=nu,
+                        scale2_um2=scale2,
                         measurements=int(doc["measurements"]),
                         parts_recorded=int(doc["parts_recorded"]), predictions=predictions,
                         measured=[str(w) for w in doc["measured"]],

@@ -325,7 +325,7 @@ class WaitTimeMPC:
         self.settings = settings or MPCSettings()
         self.contour_from_state = contour_from_state
         self.correction = correction if correction is not None else GrainCorrection()
-        self._plan_limit = self.settings.limit_um
+        self._risk: float | None = None  # the risk of the decision being made
         self._model: FactorizedPredictor = (predictor if isinstance(predictor, FactorizedPredictor)
                                             else PredictOnly(predictor))
         self._derived_from: MPCSettings | None = None
@@ -353,10 +353,11 @@ class WaitTimeMPC:
         self._derive()
         try:
             contours, note = self._checked_contours(history)
-            limit, risk, alarm, why = self._limit_for(history)
-            self._plan_limit = limit
+            alarm = self._prepare(history)
             plan = self._optimize(history, contours)
-            plan.limit_um, plan.risk, plan.alarm = limit, risk, alarm
+            plan.limit_um = float(self._limits(np.asarray([plan.wait_times_s]))[0])
+            plan.risk, plan.alarm = self._risk, alarm
+            why = self._reason(plan)
             plan.status = "; ".join(part for part in (plan.status, why, note) if part)
         except Exception as error:  # noqa: BLE001 - the press must get a plan, whatever failed
             plan = self.fallback_plan(history.k if 1 <= history.k <= N else 1,
@@ -390,7 +391,7 @@ class WaitTimeMPC:
         """
         self._derive()
         contours, _ = self._checked_contours(history)
-        self._plan_limit = self._limit_for(history)[0]
+        self._prepare(history)
         remaining = np.asarray(waits, dtype=np.float64)[None]
         finals, predicted = self._rollout(history, contours, remaining)
         final = finals[0]
@@ -398,29 +399,59 @@ class WaitTimeMPC:
                                lambda: final, [p[0] for p in predicted], "evaluated", 1)
 
     # ------------------------------------------------------------------ risk
-    def _limit_for(self, history: History) -> tuple[float, float | None, str, str]:
-        """The largest predicted grain size in field A a plan may reach, and why.
+    def _prepare(self, history: History) -> str:
+        """Set the risk of this decision; returns the mismatch alarm ("" when none).
 
-        With ``settings.risk`` it is limit - margin(risk) of the correction's predictive law,
-        at risk x ``alarm_risk_factor`` when the soft sensor's mismatch alarm is raised on this
-        workpiece; without, the fixed margin.
-
-        Returns:
-            (limit, risk used or None, the alarm or "", a one-line reason for the status).
+        The risk is ``settings.risk``, times ``alarm_risk_factor`` when the soft sensor's
+        mismatch alarm is raised on this workpiece (a wider margin); None: the fixed margin.
         """
         s = self.settings
         if s.risk is None:
-            return s.limit_um, None, "", ""
+            self._risk = None
+            return ""
         alarm = self.mismatch(history)
-        risk = s.risk * s.alarm_risk_factor if alarm else s.risk
-        risk = max(risk, RISK_RANGE[0])
-        spec_limit = s.spec.grain_size_limit_um
-        margin = self.correction.margin_um(risk)
-        why = (f"P(A > {spec_limit:g} um) <= {risk:g}: held to {spec_limit - margin:.1f} um "
-               f"(margin {margin:.1f} um; {self.correction.describe()})")
-        if alarm:
-            why = f"{alarm}: risk {s.risk:g} -> {risk:g}; {why}"
-        return spec_limit - margin, risk, alarm, why
+        self._risk = max(s.risk * s.alarm_risk_factor, RISK_RANGE[0]) if alarm else s.risk
+        return alarm
+
+    def _limits(self, waits: FloatArray) -> FloatArray:
+        """(M,) the largest predicted grain size in A each candidate (M, n) may reach.
+
+        With a risk: limit - margin(risk, the candidate's last wait wt_3) of the correction's
+        predictive law (``GrainCorrection.margins_um``); else the fixed ``limit_um``.
+        """
+        if self._risk is None:
+            return np.full(len(waits), self.settings.limit_um)
+        last = np.asarray(waits, dtype=np.float64)[:, -1]
+        return (self.settings.spec.grain_size_limit_um
+                - self.correction.margins_um(self._risk, last))
+
+    def _penalty(self, grain_a: npt.NDArray[np.floating], waits: FloatArray) -> FloatArray:
+        """(M,) the violation term of J of M candidates (their grain in A (M, nA), waits).
+
+        The fixed margin: the paper's count of nodes of A above ``limit_um``. With a risk: 0
+        where the candidate meets the chance constraint, else 1 + its probability of
+        exceeding the limit (``GrainCorrection.exceedance_probability``): every safe plan
+        costs less than every unsafe one (the wait term is below 1), and where none is safe
+        the least likely to fail is chosen, its probability traded against the waits.
+        """
+        grain = np.asarray(grain_a, dtype=np.float64)
+        if self._risk is None:
+            return np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
+        p = self.correction.exceedance_probability(
+            grain.max(axis=1), np.asarray(waits, dtype=np.float64)[:, -1],
+            self.settings.spec.grain_size_limit_um)
+        return np.where(p <= self._risk, 0.0, 1.0 + p)
+
+    def _reason(self, plan: Plan) -> str:
+        """The plan's risk, the limit it was held to and the correction, in one line."""
+        if plan.risk is None:
+            return ""
+        limit = self.settings.spec.grain_size_limit_um
+        why = (f"P(A > {limit:g} um) <= {plan.risk:g}: held to {plan.limit_um:.1f} um "
+               f"(margin {limit - plan.limit_um:.1f} um; {self.correction.describe()})")
+        if plan.alarm:
+            why = f"{plan.alarm}: risk {self.settings.risk:g} -> {plan.risk:g}; {why}"
+        return why
 
     def mismatch(self, history: History) -> str:
         """The soft sensor's mismatch alarm on the measured contours so far ("" when none).
@@ -574,7 +605,7 @@ class WaitTimeMPC:
         # The last stroke: only the grain size in field A, no contour.
         waits, parent = expand(waits)
         grain = self._level(history, N, seq, waits, parent, self._grain_outputs)
-        violations = np.count_nonzero(grain > self._plan_limit, axis=1).astype(np.float64)
+        violations = self._penalty(grain, waits)
         best = self._best(waits, violations)
         path = [level[best // (len(waits) // len(level))] for level in tree]
         return waits, violations, best, grain[best], path
@@ -670,7 +701,7 @@ class WaitTimeMPC:
             batch, parent = children(families)
             grain = self._level(history, N, prefix_contours(n - 1, families),
                                 waits[batch], parent, self._grain_outputs)
-            violations[batch] = np.count_nonzero(grain > self._plan_limit, axis=1)
+            violations[batch] = self._penalty(grain, waits[batch])
             evaluations += len(batch)
             done = np.flatnonzero(~np.isnan(violations))
             candidate = int(done[self._best(waits[done], violations[done])])
@@ -716,7 +747,7 @@ class WaitTimeMPC:
     def _make_plan(self, k: int, waits: FloatArray, grain_a: npt.NDArray[np.floating],
                    final_state: Callable[[], npt.NDArray[np.float32]],
                    contours: list[npt.NDArray[np.floating]], status: str,
-                   evaluations: int, violations: float | None = None) -> Plan:
+                   evaluations: int, penalty: float | None = None) -> Plan:
         """Build the plan of a decision from the optimizer's choice.
 
         Args:
@@ -727,15 +758,17 @@ class WaitTimeMPC:
             contours: the predicted contours s_k..s_2 the plan's predictions were fed.
             status: what the optimizer did.
             evaluations: the network evaluations the decision made.
-            violations: the count the optimizer ranked the plan by (default: counted on
-                ``grain_a``).
+            penalty: the violation term the optimizer ranked the plan by (``_penalty``;
+                default: computed on ``grain_a``).
         """
-        if violations is None:
-            violations = float(np.count_nonzero(grain_a > self._plan_limit))
+        grain = np.asarray(grain_a, dtype=np.float64)[None]
+        if penalty is None:
+            penalty = float(self._penalty(grain, waits[None])[0])
+        violations = float(np.count_nonzero(grain > self._limits(waits[None])[0]))
         wait_cost = float(self._wait_cost(waits))
         return Plan(stroke_index=k, wait_times_s=[float(w) for w in waits],
                     predicted_contours_c=contours,
-                    cost=violations + wait_cost, violations=violations, wait_cost=wait_cost,
+                    cost=penalty + wait_cost, violations=violations, wait_cost=wait_cost,
                     max_grain_size_um=float(np.max(grain_a)),
                     solve_time_ms=0.0, optimizer=self.settings.optimizer, status=status,
                     evaluations=evaluations, final_state=final_state)
@@ -778,7 +811,7 @@ class WaitTimeMPC:
             if key not in cache:
                 grain, _ = self._rollout(history, contours, np.array([key]),
                                          self._grain_outputs)
-                violations[key] = float(np.count_nonzero(grain[0] > self._plan_limit))
+                violations[key] = float(self._penalty(grain, np.array([key]))[0])
                 cache[key] = violations[key] + float(self._wait_cost(np.array(key)))
             return cache[key]
 
