@@ -3,6 +3,12 @@
 At library level, for one scenario, a named suite or a production run (``--scenario
 production-30``: nominal parts from preheated dies, the dies carried from part to part), judged
 on the plant.
+
+The MPC plans at a risk (``--risk``, default the settings' 0.1; ``none``: the spec's fixed
+margin) with a run-to-run correction learned from measured parts: ``--correction FILE`` reads
+and writes it (it persists across runs, as the MPC node's does), ``--commission N`` first
+forges N parts in steady production and measures each, and in a production run
+``--measure-every N`` has the lab measure every N-th part, ``--lab-delay D`` parts later.
 """
 
 from __future__ import annotations
@@ -53,7 +59,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--press", nargs="+", metavar="NAME",
                         help="run the suite on these presses of the variant suite "
                              "(sim_plant.variation.VARIANTS; 'all' for every one), each judged "
-                             "on its own plant, the oracle searching on it")
+                             "on its own plant, the oracle searching on it; with --scenario: "
+                             "the one press the production run forges on")
+    parser.add_argument("--risk", type=_risk, default=0.1, metavar="ALPHA",
+                        help="the MPC's chance constraint: P(largest grain size in field A > "
+                        "limit) <= ALPHA (default 0.1); 'none': the spec's fixed margin")
+    parser.add_argument("--commission", type=int, default=0, metavar="N",
+                        help="commission the MPC on each press first: N parts in steady "
+                        "production, each measured (default 0: the correction as it is)")
+    parser.add_argument("--measure-every", type=int, default=0, metavar="N",
+                        help="production run: the lab measures every N-th part (0: none)")
+    parser.add_argument("--lab-delay", type=int, default=0, metavar="PARTS",
+                        help="production run: a measurement reaches the MPC this many parts "
+                        "after its part (default 0)")
+    parser.add_argument("--correction", metavar="JSON",
+                        help="the MPC's correction state: read at the start (a missing file: "
+                        "the prior), written at the end (one press only)")
     parser.add_argument("--cycles", type=_positive_int, metavar="N",
                         help="production run: the number of parts (default: the run's)")
     parser.add_argument("--controllers", nargs="+", choices=CONTROLLERS,
@@ -76,6 +97,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", help="write the full report as JSON to this file")
     parser.add_argument("--plot", metavar="PNG", help="planned / disturbed / corrected rows")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def _risk(text: str) -> float | None:
+    if text.lower() == "none":
+        return None
+    value = float(text)
+    from deepforge_ros.control.correction import RISK_RANGE
+
+    if not RISK_RANGE[0] <= value <= RISK_RANGE[1]:
+        raise argparse.ArgumentTypeError(f"must lie in [{RISK_RANGE[0]:g}, {RISK_RANGE[1]:g}] "
+                                         "or be 'none'")
+    return value
 
 
 def _positive_int(text: str) -> int:
@@ -105,14 +138,8 @@ def controllers_of(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the scenario or suite and print the report; exit 2 on a bad spec or cluster."""
-    from deepforge_ros.control.closed_loop import (
-        SUITES,
-        ClosedLoop,
-        run_suite,
-        save_report,
-    )
+    from deepforge_ros.control.closed_loop import ClosedLoop
     from deepforge_ros.control.mpc import MPCSettings
-    from deepforge_ros.parallel import ClusterError, cluster
     from deepforge_ros.spec import SpecError, load_spec
 
     try:
@@ -135,11 +162,70 @@ def run(args: argparse.Namespace) -> int:
         from sim_plant.process import Plant, PlantSettings
 
         plant = Plant(PlantSettings(refine=args.refine))
-    loop = ClosedLoop(predictor, MPCSettings(spec=spec, optimizer=args.optimizer), plant)
-    if args.scenario:
-        return _run_production(args, loop, controllers, predictor)
+    settings = MPCSettings(spec=spec, optimizer=args.optimizer, risk=args.risk)
+    if args.press and not args.scenario:
+        return _run_presses(args, settings, controllers, predictor)
+    press = None
     if args.press:
-        return _run_presses(args, loop, controllers, predictor)
+        from sim_plant.variation import VARIANTS
+
+        if len(args.press) != 1 or args.press[0] not in VARIANTS:
+            print(f"deepforge closed-loop: a production run takes one press of "
+                  f"{', '.join(VARIANTS)}; got {' '.join(args.press)}", file=sys.stderr)
+            return 2
+        if plant is not None:
+            print("deepforge closed-loop: --refine applies to the nominal plant only",
+                  file=sys.stderr)
+            return 2
+        press = VARIANTS[args.press[0]]
+    correction = _open_correction(args, press)
+    loop = ClosedLoop(predictor, settings, plant, press=press, correction=correction)
+    if args.commission and predictor is not None:
+        _commission(args, loop)
+    if args.scenario:
+        code = _run_production(args, loop, controllers, predictor)
+    else:
+        code = _run_scenarios(args, loop, controllers, predictor, spec)
+    if args.correction and loop.correction is not None:
+        loop.correction.save(args.correction)
+        print(f"correction saved to {args.correction}: {loop.correction.describe()}",
+              file=sys.stderr)
+    return code
+
+
+def _open_correction(args: argparse.Namespace, press: Any) -> Any:
+    """The correction the MPC starts from: ``--correction``'s file, else the prior."""
+    from deepforge_ros.control.closed_loop import press_name
+    from deepforge_ros.control.correction import GrainCorrection
+
+    name = press_name(press)
+    if not args.correction:
+        return GrainCorrection(name)
+    correction, note = GrainCorrection.open(args.correction, name)
+    if note:
+        print(f"deepforge closed-loop: {note}", file=sys.stderr)
+    return correction
+
+
+def _commission(args: argparse.Namespace, loop: Any) -> None:
+    """Commission the loop's MPC on ``--commission`` measured parts; progress on stderr."""
+    from deepforge_ros.control.closed_loop import COMMISSIONING, commission
+
+    for row in commission(loop, COMMISSIONING.scenarios(args.commission)):
+        update = row["update"]
+        text = (f"residual {update['residual_um']:+.1f} um -> bias {update['bias_um']:+.2f} "
+                f"um" if isinstance(update, dict) else update)
+        print(f"  commissioning {row['part']}: waits "
+              f"{'/'.join(f'{w:g}' for w in row['waits_s'])} s, true max grain in A "
+              f"{row['max_grain_a_um']:.1f} um, {text}", file=sys.stderr, flush=True)
+
+
+def _run_scenarios(args: argparse.Namespace, loop: Any, controllers: list[str],
+                   predictor: Any, spec: Any) -> int:
+    """One scenario or a named suite; the report on stdout (and --output, --plot)."""
+    from deepforge_ros.control.closed_loop import SUITES, run_suite, save_report
+    from deepforge_ros.parallel import ClusterError, cluster
+
     if args.suite:
         scenarios = SUITES[args.suite]()
     else:
@@ -154,6 +240,12 @@ def run(args: argparse.Namespace) -> int:
     except ClusterError as error:
         print(f"deepforge closed-loop: {error}", file=sys.stderr)
         return 2
+    report["risk"] = loop.settings.risk
+    if loop.correction is not None:
+        from deepforge_ros.control.closed_loop import correction_view
+
+        report["correction"] = {**(correction_view(loop.correction, loop.settings.risk) or {}),
+                                "describe": loop.correction.describe()}
     if args.output:
         report["provenance"] = started
         save_report(report, args.output)
@@ -181,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_presses(args: argparse.Namespace, loop: Any, controllers: list[str],
+def _run_presses(args: argparse.Namespace, settings: Any, controllers: list[str],
                  predictor: Any) -> int:
     """The suite (default press-6) on each named press, totals inside / outside the ranges."""
     from deepforge_ros.control.closed_loop import SUITES, run_press_suite, save_report
@@ -209,9 +301,10 @@ def _run_presses(args: argparse.Namespace, loop: Any, controllers: list[str],
 
     try:
         with cluster(args.workers, args.scheduler) as client:
-            report = run_press_suite(predictor, loop.settings,
+            report = run_press_suite(predictor, settings,
                                      {n: VARIANTS[n] for n in names}, scenarios, controllers,
-                                     client=client, on_press=keep)
+                                     client=client, on_press=keep,
+                                     commission_parts=args.commission)
     except ClusterError as error:
         print(f"deepforge closed-loop: {error}", file=sys.stderr)
         return 2
@@ -279,7 +372,8 @@ def _run_production(args: argparse.Namespace, loop: Any, controllers: list[str],
                   f"{r.max_grain_a_um:.1f} um", file=sys.stderr, flush=True)
 
     report = run_production(loop, production, controllers, parts=args.cycles,
-                            on_part=progress)
+                            on_part=progress, measure_every=args.measure_every,
+                            lab_delay_parts=args.lab_delay)
     if args.output:
         report["provenance"] = started
         save_report(report, args.output)

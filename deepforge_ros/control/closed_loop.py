@@ -598,7 +598,8 @@ def run_press_suite(predictor: Predictor | None, mpc_settings: MPCSettings,
     from sim_plant.variation import outside_training
 
     report: dict[str, Any] = {"scenarios": [asdict(s) for s in scenarios],
-                              "controllers": list(controllers), "presses": {}}
+                              "controllers": list(controllers), "presses": {},
+                              "risk": mpc_settings.risk}
     report["commission_parts"] = commission_parts
     for name, press in presses.items():
         loop = ClosedLoop(predictor, mpc_settings, press=press,
@@ -812,7 +813,7 @@ def run_production(loop: ClosedLoop, production: ProductionRun, controllers: lis
         raise ValueError(f"measure_every {measure_every} and lab_delay_parts "
                          f"{lab_delay_parts} must be >= 0")
     report["production"].update(measure_every=measure_every, lab_delay_parts=lab_delay_parts,
-                                press=press_name(loop.press))
+                                press=press_name(loop.press), risk=loop.settings.risk)
     produced: dict[str, list[ProductionPart]] = {}
     for controller in controllers:
         dies = plant.preheated_dies(preheat)

@@ -201,13 +201,18 @@ class CorrectionSettings:
     """The prior and the forgetting of the run-to-run correction (module docstring).
 
     Attributes:
-        prior_bias_um: prior mean of the bias (0: the model is unbiased on its plant).
-        prior_bias_sd_um: prior spread of the bias around it; with ``prior_residual_sd_um``
-            it sets kappa_0 = (residual sd / bias sd)^2.
+        prior_bias_um: prior mean of b0 (0: the model is unbiased on its plant; measured
+            -0.005 um on 124 held-out nominal cycles near the limit).
+        prior_bias_sd_um: prior spread of b0 (1 um: a press is assumed close to the plant
+            until its parts say otherwise); with ``prior_residual_sd_um`` it sets the prior
+            weight (residual sd / bias sd)^2 = 2.25 parts.
         prior_residual_sd_um: prior part-to-part spread s_0 of the model's error (1.50 um on
             the trained plant near the limit).
         prior_slope_sd_um: prior spread of b1, the bias's change per ``W_SCALE_S`` of last
-            wait (its prior mean is 0).
+            wait (prior mean 0). 3 um: wide enough that a few measured parts at two last
+            waits can teach it (the doubled grain growth needs about 8), at the price of a
+            wider prior margin away from the nominal last wait (docs/control.md: 2 um gave a
+            slope too shrunk to restore that press's spec within 5 measured parts).
         prior_count: nu_0, how many parts the prior's spread is worth.
         forgetting_per_part: lambda, the evidence kept per part forged (0.98: a part 35 parts
             ago weighs half).
@@ -215,7 +220,7 @@ class CorrectionSettings:
 
     prior_bias_um: float = 0.0
     prior_bias_sd_um: float = 1.0
-    prior_slope_sd_um: float = 1.0
+    prior_slope_sd_um: float = 3.0
     prior_residual_sd_um: float = 1.5
     prior_count: float = 10.0
     forgetting_per_part: float = 0.98
@@ -349,6 +354,17 @@ class GrainCorrection:
         x = features(last_wait_s)
         loc = np.asarray(predicted_max_um, dtype=np.float64) + x @ np.asarray(self.coef_um)
         return np.asarray(student_t.sf((limit_um - loc) / self._scales(x), self.nu))
+
+    def fallback_margins_um(self, risk: float, last_wait_s: npt.ArrayLike
+                            ) -> npt.NDArray[np.float64]:
+        """Margins with the expected bias at each last wait, the spread at ``W_REF_S``.
+
+        What the MPC ranks plans by when none meets the chance constraint: the learned bias
+        counts, the doubt that grows away from the waits measured does not.
+        """
+        x = features(last_wait_s)
+        return np.asarray(x @ np.asarray(self.coef_um)
+                          + student_t.ppf(1.0 - risk, self.nu) * self.spread_um)
 
     def margin_um(self, risk: float, last_wait_s: float = W_REF_S) -> float:
         """``margins_um`` of one last wait (default: the reference wait)."""

@@ -429,18 +429,25 @@ class WaitTimeMPC:
         """(M,) the violation term of J of M candidates (their grain in A (M, nA), waits).
 
         The fixed margin: the paper's count of nodes of A above ``limit_um``. With a risk: 0
-        where the candidate meets the chance constraint, else 1 + its probability of
-        exceeding the limit (``GrainCorrection.exceedance_probability``): every safe plan
-        costs less than every unsafe one (the wait term is below 1), and where none is safe
-        the least likely to fail is chosen, its probability traded against the waits.
+        for a plan that meets the chance constraint (no node above its own limit,
+        ``_limits``); every such plan costs less than every other (the wait term is below 1).
+        An unsafe plan costs the count of nodes above the limit with the correction's
+        expected bias at its own last wait but the spread of the reference wait (at least
+        1): where no plan is safe, the fewest nodes over win, traded against the waits, and
+        a long last wait is not ruled out by the prior's doubt about it alone. (Ranking the
+        unsafe plans by their own limits favoured the waits the prior doubts least, and by
+        their probability of failing the waits the model, wrong on that press, promised most
+        of: both missed the spec more often, in the suites of docs/control.md.)
         """
         grain = np.asarray(grain_a, dtype=np.float64)
+        own = np.count_nonzero(grain > self._limits(waits)[:, None], axis=1).astype(np.float64)
         if self._risk is None:
-            return np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
-        p = self.correction.exceedance_probability(
-            grain.max(axis=1), np.asarray(waits, dtype=np.float64)[:, -1],
-            self.settings.spec.grain_size_limit_um)
-        return np.where(p <= self._risk, 0.0, 1.0 + p)
+            return own
+        last = np.asarray(waits, dtype=np.float64)[:, -1]
+        reference = (self.settings.spec.grain_size_limit_um
+                     - self.correction.fallback_margins_um(self._risk, last))
+        over = np.count_nonzero(grain > reference[:, None], axis=1).astype(np.float64)
+        return np.where(own == 0, 0.0, np.maximum(1.0, over))
 
     def _reason(self, plan: Plan) -> str:
         """The plan's risk, the limit it was held to and the correction, in one line."""
