@@ -249,3 +249,79 @@ def test_the_mismatch_alarm_widens_the_margin(paper_histories: list[History]) ->
     assert alarmed.alarm.startswith("mismatch alarm on s1") and "mismatch alarm" in alarmed.status
     assert alarmed.risk == pytest.approx(0.01)
     assert alarmed.limit_um < calm.limit_um - 1.0
+
+
+# ---------------------------------------------------------------------------- in the loop
+def test_a_production_run_learns_from_its_lab_in_order() -> None:
+    """Five parts, every second measured, one part late: the measurements of parts 2 and 4
+    reach the MPC after parts 3 and 5, each compared with that part's own final prediction
+    (its true field, as the lab measures it, minus what the MPC predicted), and the
+    correction in force at each part counts the measurements applied before it."""
+    from deepforge_ros.control.closed_loop import (
+        ClosedLoop,
+        format_production,
+        lab_measurement,
+        run_production,
+    )
+    from deepforge_ros.model.inference import SoftSensor
+    from sim_plant.process import Plant, PlantSettings
+    from sim_plant.scenarios import PRODUCTION_RUNS
+
+    loop = ClosedLoop(SoftSensor.load(None), MPCSettings(), Plant(PlantSettings(refine=1)),
+                      correction=GrainCorrection("line-1"))
+    report = run_production(loop, PRODUCTION_RUNS["production-50"], ["mpc"], parts=5,
+                            measure_every=2, lab_delay_parts=1)
+    rows = report["controllers"]["mpc"]["results"]
+    parts = report["_parts"]["mpc"]
+    assert [r["measured"] for r in rows] == [False, True, False, True, False]
+    assert [len(r["updates"]) for r in rows] == [0, 0, 1, 0, 1]
+    assert [r["correction"]["measurements"] for r in rows] == [0, 0, 0, 1, 1]
+    for measured, applied in ((1, 2), (3, 4)):
+        update = rows[applied]["updates"][0]
+        result = parts[measured].result
+        assert update["workpiece_id"] == result.scenario.name
+        expected, _, _, _ = _residual_of(result, lab_measurement(result, SPEC))
+        assert update["residual_um"] == pytest.approx(expected, abs=1e-9)
+        assert update["last_wait_s"] == result.waits_s[-1]
+    assert loop.correction is not None and loop.correction.measurements == 2
+    assert report["controllers"]["mpc"]["final_correction"]["measurements"] == 2
+    text = format_production(report)
+    assert "a part measured every 2 (reaching the controller 1 part(s) later)" in text
+    assert "<- 2:" in text and "<- 4:" in text
+
+
+def _residual_of(result: object, measurement: Measurement) -> tuple[float, float, float, int]:
+    """The residual computed here from the part's own fields: measured max - predicted max."""
+    predicted = result.predicted_grain_um  # type: ignore[attr-defined]
+    rows, cols = np.asarray(measurement.rows), np.asarray(measurement.cols)
+    measured = np.asarray(measurement.grain_size_um)
+    pred = np.asarray(predicted)[rows, cols]
+    return float(measured.max() - pred.max()), float(measured.max()), float(pred.max()), len(rows)
+
+
+def test_commissioning_measures_every_part() -> None:
+    from deepforge_ros.control.closed_loop import COMMISSIONING, ClosedLoop, commission
+    from deepforge_ros.model.inference import SoftSensor
+    from sim_plant.variation import VARIANTS
+
+    loop = ClosedLoop(SoftSensor.load(None), MPCSettings(), press=VARIANTS["grain-growth-2x"],
+                      correction=GrainCorrection("grain-growth-2x"))
+    rows = commission(loop, COMMISSIONING.scenarios(2))
+    assert [r["update"]["measurements"] for r in rows] == [1, 2]
+    assert loop.correction is not None and loop.correction.measurements == 2
+    assert {r["part"] for r in rows} == {"commissioning part 1", "commissioning part 2"}
+
+
+def test_closed_loop_risk_option() -> None:
+    import argparse
+
+    from deepforge_ros.commands import closed_loop as command
+
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    assert parser.parse_args([]).risk == 0.1
+    assert parser.parse_args(["--risk", "none"]).risk is None
+    assert parser.parse_args(["--risk", "0.05"]).risk == 0.05
+    for bad in ("0", "0.7", "nan"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--risk", bad])

@@ -377,6 +377,10 @@ def _run_production(args: argparse.Namespace, loop: Any, controllers: list[str],
     if args.output:
         report["provenance"] = started
         save_report(report, args.output)
+    if args.plot:
+        from deepforge_ros.control.figures import plot_production
+
+        plot_production(Path(args.plot), report, loop.spec)
     if args.json:
         clean: dict[str, Any] = {k: v for k, v in report.items() if not k.startswith("_")}
         print(json.dumps(clean, indent=1, default=str))

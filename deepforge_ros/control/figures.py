@@ -70,3 +70,72 @@ def plot_corrections(path: Path | str | None, report: dict[str, Any], spec: Part
     if path is not None:
         fig.savefig(path, dpi=100)
     return fig
+
+
+def plot_production(path: Path | str | None, report: dict[str, Any], spec: PartSpec) -> Figure:
+    """Plot a production run with a lab: per part, what happened and what the MPC knew.
+
+    Top: the true largest grain size in field A of every part under each controller, the
+    limit, and the MPC's own prediction with the limit it held its plan to (35 um minus the
+    correction's margin); the parts the lab measured are ringed, and a dotted line marks
+    where their measurement reached the controller. Bottom: the correction in force (bias at
+    the nominal last wait, the margin) and the total wait of each part. ``report`` is
+    ``run_production``'s (JSON-ready rows).
+
+    Returns:
+        The ``matplotlib.figure.Figure``.
+    """
+    run = report["production"]
+    fig = Figure(figsize=(11.0, 7.0), layout="constrained")
+    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
+    waits_ax = bottom.twinx()
+    limit = spec.grain_size_limit_um
+    colours = {"open-loop": "tab:gray", "mpc": "tab:blue", "oracle": "tab:green"}
+    for controller, block in report["controllers"].items():
+        rows = block["results"]
+        parts = [r["part"] for r in rows]
+        true = [r["max_grain_a_um"] for r in rows]
+        top.plot(parts, true, "o-", ms=3.5, lw=1.0, color=colours.get(controller, "k"),
+                 label=f"{controller}: true (met {block['spec_met']}/{block['parts']})")
+        waits_ax.plot(parts, [r["total_wait_s"] for r in rows], "-", lw=1.0, alpha=0.6,
+                      color=colours.get(controller, "k"),
+                      label=f"{controller}: total wait (s, right axis)")
+        if controller != "mpc":
+            continue
+        top.plot(parts, [r["predicted_max_grain_a_um"] for r in rows], "x", ms=4,
+                 color="tab:orange", label="mpc: predicted by the soft sensor")
+        held = [min(x for x in r["limits_um"]) if r["limits_um"] else float("nan")
+                for r in rows]
+        top.step(parts, held, where="mid", color="tab:orange", lw=0.8, ls="--",
+                 label="mpc: limit the plan was held to (35 um - margin)")
+        measured = [r for r in rows if r["measured"]]
+        top.plot([r["part"] for r in measured], [r["max_grain_a_um"] for r in measured], "o",
+                 ms=9, mfc="none", color="tab:red", label="measured by the lab")
+        for r in rows:
+            if r["updates"]:
+                top.axvline(r["part"] + 0.5, color="tab:red", lw=0.6, ls=":")
+        corr = [r["correction"] or {} for r in rows]
+        bottom.plot(parts, [c.get("bias_um", float("nan")) for c in corr], "s-", ms=3,
+                    color="tab:purple", label="mpc: learned bias at the nominal last wait (um)")
+        bottom.plot(parts, [c.get("margin_um", float("nan")) for c in corr], "^-", ms=3,
+                    color="tab:orange", label="mpc: margin at the nominal last wait (um)")
+    top.axhline(limit, color="k", lw=1.2, label=f"limit {limit:g} um")
+    top.set_ylabel("largest grain size in field A (um)")
+    top.legend(fontsize=7.5, ncols=2, loc="upper right")
+    top.grid(alpha=0.3)
+    bottom.set_xlabel("part (in production order)")
+    bottom.set_ylabel("correction in force (um)")
+    waits_ax.set_ylabel("total wait of the part (s)")
+    waits_ax.set_ylim(bottom=0.0)
+    handles = bottom.get_legend_handles_labels()
+    more = waits_ax.get_legend_handles_labels()
+    bottom.legend(handles[0] + more[0], handles[1] + more[1], fontsize=7.5, ncols=2,
+                  loc="upper right")
+    bottom.grid(alpha=0.3)
+    fig.suptitle(f"{run['name']} on press {run.get('press', 'nominal')}: dies preheated to "
+                 f"{run['die_preheat_c']:g} C, a part measured every {run['measure_every']} "
+                 f"(reaching the controller {run['lab_delay_parts']} part(s) later), risk "
+                 f"{run.get('risk')}", fontsize=9.5)
+    if path is not None:
+        fig.savefig(path, dpi=100)
+    return fig
