@@ -6,5 +6,6 @@ field_a:
   rows: [1, 19]
   cols: [0, 10]
 grain_size_limit_um: 35.0     # the final mean austenite grain size must stay at or below this
-safety_margin_um: 2.0         # the controller plans against limit - margin (model error, noise)
+safety_margin_um: 2.0         # fixed-margin mode only (risk none): plans held to limit - margin;
+                              # with a risk the margin comes from the run-to-run correction
 wait_cost_weight: 0.3         # k of J = violations + k * sum(normalized waits)

@@ -919,7 +919,8 @@ def format_learning(report: dict[str, Any]) -> str:
     block = report["controllers"]["mpc"]
     lines = [f"mpc on press {run['press']}, a part measured every {run['measure_every']} "
              f"(reaching the controller {run['lab_delay_parts']} part(s) later):",
-             "  part  waits (s)       true A  pred A  bound A  alarm   bias  margin  n  lab"]
+             "  part  waits (s)       true A  pred A  bound A  alarm   bias  slope  margin   n"
+             "  lab"]
     for r in block["results"]:
         corr = r["correction"] or {}
         bound = r["grain_a_upper_um"]
@@ -931,12 +932,15 @@ def format_learning(report: dict[str, Any]) -> str:
                      f"{' ' if r['spec_met'] else ''} {r['predicted_max_grain_a_um']:6.1f}  "
                      f"{bound if bound is not None else math.nan:7.1f}  "
                      f"{'ALARM' if r['alarm'] else '-':<5} {corr.get('bias_um', math.nan):+6.1f}"
-                     f"  {corr.get('margin_um', math.nan):6.1f} {corr.get('measurements', 0):>2}"
-                     f"  {lab}")
+                     f" {corr.get('slope_um', math.nan):+6.1f}"
+                     f"  {corr.get('margin_um', math.nan):6.1f}"
+                     f"  {corr.get('measurements', 0):>2}  {lab}")
     lines.append("  true A / pred A: the largest grain size (um) in field A, true (! = above "
                  "the limit) and as the MPC planned it; bound: the soft sensor's calibrated "
-                 "bound; bias, margin, n: the correction in force (n measured parts); M: the "
-                 "lab measures the part; <- part: residual of a measurement applied after it")
+                 "bound; bias, slope, margin, n: the correction in force (bias and margin at "
+                 "the nominal last wait of 10 s, slope per 10 s more; n measured parts); M: "
+                 "the lab measures the part; <- part: residual of a measurement applied after "
+                 "it")
     restored = block.get("restored_after_measurements")
     lines.append("  the spec held for every part after "
                  + (f"{restored} measured part(s)" if restored is not None
