@@ -429,25 +429,25 @@ class WaitTimeMPC:
         """(M,) the violation term of J of M candidates (their grain in A (M, nA), waits).
 
         The fixed margin: the paper's count of nodes of A above ``limit_um``. With a risk: 0
-        for a plan that meets the chance constraint (no node above its own limit,
-        ``_limits``); every such plan costs less than every other (the wait term is below 1).
-        An unsafe plan costs the count of nodes above the limit with the correction's
-        expected bias at its own last wait but the spread of the reference wait (at least
-        1): where no plan is safe, the fewest nodes over win, traded against the waits, and
-        a long last wait is not ruled out by the prior's doubt about it alone. (Ranking the
-        unsafe plans by their own limits favoured the waits the prior doubts least, and by
-        their probability of failing the waits the model, wrong on that press, promised most
-        of: both missed the spec more often, in the suites of docs/control.md.)
+        for a plan that meets the chance constraint (its largest predicted grain size in A at
+        most its own limit, ``_limits``); every such plan costs less than every other (the
+        wait term is below 1). An unsafe plan is judged against the limit less the learned
+        bias at its own last wait and the margin's spread at the nominal last wait (the
+        prior's growing doubt about long last waits left out): it costs the number of nodes
+        of A over that limit (at least 1), plus its largest excess over it in units of ten
+        spreads, so that of two plans with as many nodes over the one less far over wins.
         """
         grain = np.asarray(grain_a, dtype=np.float64)
-        own = np.count_nonzero(grain > self._limits(waits)[:, None], axis=1).astype(np.float64)
         if self._risk is None:
-            return own
+            return np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
         last = np.asarray(waits, dtype=np.float64)[:, -1]
+        largest = grain.max(axis=1)
+        safe = largest <= self._limits(waits)
         reference = (self.settings.spec.grain_size_limit_um
                      - self.correction.fallback_margins_um(self._risk, last))
-        over = np.count_nonzero(grain > reference[:, None], axis=1).astype(np.float64)
-        return np.where(own == 0, 0.0, np.maximum(1.0, over))
+        over = np.count_nonzero(grain > reference[:, None], axis=1)
+        excess = np.maximum(largest - reference, 0.0) / (10.0 * self.correction.spread_um)
+        return np.where(safe, 0.0, np.maximum(over, 1) + excess)
 
     def _reason(self, plan: Plan) -> str:
         """The plan's risk, the limit it was held to and the correction, in one line."""
