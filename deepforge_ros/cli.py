@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("replay", "play a recorded bag back onto the graph with its timing and /clock"),
     "bag-info": ("bag_info", "what a recorded bag holds (like ros2 bag info)"),
     "keys": ("keys", "generate the key pair the controller signs its commands with"),
+    "measure": ("measure", "send measured parts (a CSV of grain sizes) to a press's controller"),
 }
 
 

@@ -19,7 +19,8 @@ from pathlib import Path
 from deepforge_ros.executables import EXECUTABLES
 
 PACKAGE = "deepforge_ros"
-MESSAGE_TYPES = ("PressEvent", "SurfaceTemperature", "MicrostructureField", "WaitTimeCommand")
+MESSAGE_TYPES = ("PressEvent", "SurfaceTemperature", "MicrostructureField", "WaitTimeCommand",
+                 "PartMeasurement", "GrainCorrection")
 OK, WARN, FAIL = "ok", "warn", "fail"
 # ROS_DOMAIN_ID on Linux (the ROS 2 "domain ID" concept page): a domain's DDS participants use
 # UDP ports 7400 + 250 x id + offsets. Ids 0-101 stay below the kernel's ephemeral port range

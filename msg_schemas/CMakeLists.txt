@@ -10,6 +10,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/SurfaceTemperature.msg"
   "msg/MicrostructureField.msg"
   "msg/WaitTimeCommand.msg"
+  "msg/PartMeasurement.msg"
+  "msg/GrainCorrection.msg"
   DEPENDENCIES std_msgs
 )
 

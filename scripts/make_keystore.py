@@ -53,17 +53,18 @@ OPERATOR = "operator"
 # Which contract topics each node publishes and subscribes (README, "The ROS 2 graph").
 PUBLISHES: dict[str, tuple[topics.Topic, ...]] = {
     topics.PLANT_NODE: (topics.IR_IMAGE, topics.PRESS_EVENTS, topics.GROUND_TRUTH,
-                        topics.DIE_TEMPERATURE, topics.CLOCK, topics.DIAGNOSTICS),
+                        topics.DIE_TEMPERATURE, topics.PART_MEASUREMENTS, topics.CLOCK,
+                        topics.DIAGNOSTICS),  # (part measurements: its simulated lab)
     topics.SOFT_SENSOR_NODE: (topics.SURFACE_TEMPERATURE, topics.FIELDS,
                               topics.GRAIN_SIZE_IMAGE, topics.DIAGNOSTICS),
-    topics.MPC_NODE: (topics.WAIT_TIME_CMD, topics.DIAGNOSTICS),
+    topics.MPC_NODE: (topics.WAIT_TIME_CMD, topics.GRAIN_CORRECTION, topics.DIAGNOSTICS),
     topics.RECORDER_NODE: (topics.DIAGNOSTICS,),
 }
 SUBSCRIBES: dict[str, tuple[topics.Topic, ...]] = {
     topics.PLANT_NODE: (topics.WAIT_TIME_CMD,),
     topics.SOFT_SENSOR_NODE: (topics.IR_IMAGE, topics.PRESS_EVENTS, topics.CLOCK),
     topics.MPC_NODE: (topics.SURFACE_TEMPERATURE, topics.PRESS_EVENTS, topics.FIELDS,
-                      topics.CLOCK),
+                      topics.PART_MEASUREMENTS, topics.CLOCK),
     topics.RECORDER_NODE: topics.TOPICS,
 }
 # Read-only parameter services an operator may call (never set_parameters*).

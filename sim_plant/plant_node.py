@@ -29,6 +29,12 @@ those of steady production (``Plant.production_dies``), or soaked at ``die_prehe
 (``preheated``); ``scenario`` (the default) takes the production run's preheat for a
 ``production-N`` scenario and steady production for every other.
 
+Lab: with ``lab_every_n`` = N > 0 a simulated metallography lab measures every N-th finished
+part on the plant's true final grain-size field, at every node of field A, and publishes it on
+``quality/part_measurements`` when ``lab_delay_parts`` more parts have finished (the lab takes
+hours), or at the end of the run (``deepforge_ros.graph.learning.SimulatedLab``); every
+pending measurement is published and acknowledged before the node exits.
+
 The cycle's state machine, its sim clock and its worker loop are plain Python
 (``deepforge_ros.graph.press_cycle.PressCycle``, unit-tested in one process); this node adapts
 them: it is the cycle's ports (clock, events, frames, true fields) and feeds it the commands.
@@ -42,13 +48,15 @@ from dataclasses import replace
 from typing import Any
 
 import numpy as np
-from deepforge_msgs.msg import MicrostructureField, PressEvent, WaitTimeCommand
+from deepforge_msgs.msg import MicrostructureField, PartMeasurement, PressEvent, WaitTimeCommand
+from rclpy.duration import Duration
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Temperature
 
 from deepforge_ros import layout
 from deepforge_ros.graph import auth, topics
-from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Source
+from deepforge_ros.graph.data import GROUND_TRUTH_MODEL_ID, Event, Fields, Phase, Source
+from deepforge_ros.graph.learning import DEFAULT_LAB_METHOD, SimulatedLab
 from deepforge_ros.graph.press import (
     NOT_AUTHENTICATED_WARNING,
     CommandGate,
@@ -79,6 +87,7 @@ THERMOCOUPLE_FRAME = "lower_die_thermocouple"
 # The simulated thermocouple reads the die model's temperature at its point exactly; 0 is
 # sensor_msgs/Temperature's "variance unknown" (a real sheathed type K: about +-2.2 K, class 2).
 THERMOCOUPLE_VARIANCE_K2 = 0.0
+LAB_ACK_TIMEOUT_S = 10.0  # the end of a run: wait this long for the last measurements' acks
 
 PARAMS = (
     Param("mode", "realtime (sim clock at real_time_factor) or lockstep (tests)",
@@ -127,6 +136,13 @@ PARAMS = (
     Param("command_public_keys", "Ed25519 public key files of the controller(s) whose signed "
           "commands are applied, comma-separated; empty = commands are not authenticated",
           read_only=True),
+    Param("lab_every_n", "simulated lab: measure every N-th finished part (parts N, 2N, ...) "
+          "on the true final grain size at every node of field A; 0 = no lab", 0, 1_000_000,
+          read_only=True),
+    Param("lab_delay_parts", "simulated lab: the measurement of part i is published when part "
+          "i + this has finished, or at the end of the run", 0, 1_000_000, read_only=True),
+    Param("lab_method", f"simulated lab: the method its measurements name (default "
+          f"{DEFAULT_LAB_METHOD!r})", read_only=True),
 )
 
 
@@ -171,6 +187,8 @@ class PlantNode(DeepForgeNode):
         self.event_pub = self.publisher(topics.PRESS_EVENTS, PressEvent)
         self.truth_pub = self.publisher(topics.GROUND_TRUTH, MicrostructureField)
         self.die_pub = self.publisher(topics.DIE_TEMPERATURE, Temperature)
+        self.measurement_pub = self.publisher(topics.PART_MEASUREMENTS, PartMeasurement)
+        self.final_grain: dict[str, Any] = {}  # true final grain size, until the quench
         # Volatile: a restarted press must not act on commands kept from before its restart.
         self.command_sub = self.create_subscription(
             WaitTimeCommand, topics.WAIT_TIME_CMD.name, self.on_command,
@@ -180,6 +198,12 @@ class PlantNode(DeepForgeNode):
         self.add_post_set_parameters_callback(lambda _c: self._reconfigure())
         press = self.get_namespace().strip("/").replace("/", "-") or "press"
         self.press = press
+        from deepforge_ros.spec import load_spec
+
+        self.lab = SimulatedLab(int(self.param("lab_every_n")),
+                                int(self.param("lab_delay_parts")),
+                                str(self.param("lab_method")) or DEFAULT_LAB_METHOD,
+                                load_spec(), press)
         # Workpiece ids stay unique across restarts of the press: a controller that kept the
         # history of "press1-000001" must not take a new billet for that finished one.
         self.session = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
@@ -274,8 +298,24 @@ class PlantNode(DeepForgeNode):
         self.clock_pub.publish(msg)
 
     def event(self, event: Event) -> None:
-        """Publish a press event."""
+        """Publish a press event; at a quench, the lab's measurements that are due."""
         self.event_pub.publish(convert.event_to_msg(event, self.press))
+        if event.phase == Phase.QUENCH:
+            grain = self.final_grain.pop(event.workpiece_id, None)
+            if grain is not None:
+                try:
+                    due = self.lab.part_finished(event.workpiece_id, grain, event.stamp_ns)
+                except ValueError as error:  # a true field no lab could measure: say so
+                    self.get_logger().warning(f"lab: {error}")
+                    due = []
+                self._publish_measurements(due)
+
+    def _publish_measurements(self, measurements: list[Any]) -> None:
+        for measurement in measurements:
+            self.measurement_pub.publish(convert.measurement_to_msg(
+                measurement, self.cycle.sim_ns, "lab"))
+            self.get_logger().info(f"lab: {measurement.workpiece_id} measured at "
+                                   f"{len(measurement.grain_size_um)} nodes of field A")
 
     def frame(self, camera: Any, state: Any, stamp_ns: int) -> None:
         """Render the workpiece's surface through the camera and publish the IR frame."""
@@ -298,6 +338,8 @@ class PlantNode(DeepForgeNode):
 
     def truth(self, workpiece_id: str, k: int, state: Any, stamp_ns: int) -> None:
         """Publish the true fields at the end of wait k (with ``publish_ground_truth``)."""
+        if k == layout.N_STROKES and self.lab.enabled:  # the lab measures the final field
+            self.final_grain[workpiece_id] = np.array(state.states[-1][layout.GRAIN_SIZE])
         if self.param("publish_ground_truth"):
             self.truth_pub.publish(convert.fields_to_msg(Fields(
                 stamp_ns, workpiece_id, k, Source.GROUND_TRUTH, GROUND_TRUTH_MODEL_ID,
@@ -312,7 +354,8 @@ class PlantNode(DeepForgeNode):
             present = {name for name, space in self.get_node_names_and_namespaces()
                        if space == ns}
             matched = all(pub.get_subscription_count() >= self.count_subscribers(pub.topic_name)
-                          for pub in (self.image_pub, self.event_pub, self.truth_pub))
+                          for pub in (self.image_pub, self.event_pub, self.truth_pub,
+                                      self.measurement_pub))
             # The controller's and the soft sensor's endpoints exist (created before their
             # warm-up; a node's name is visible before, while it loads its model), so their
             # publishers are being matched to the recorder while they warm up: a best-effort
@@ -339,11 +382,25 @@ class PlantNode(DeepForgeNode):
             self.get_logger().error(f"press cycle failed: {type(error).__name__}: {error}")
             self.diagnose(WARN, f"press cycle failed: {error}", self._values(), "cycles")
         finally:
+            if not self.stop.is_set():
+                self._flush_lab()
             self.done.set()
             if self.param("exit_when_done") and not self.stop.is_set():
                 time.sleep(1.0)  # let reliable messages reach every subscriber
                 self.get_logger().info("all cycles done: shutting down")
                 self.context.try_shutdown()
+
+    def _flush_lab(self) -> None:
+        """The end of the run: publish every pending measurement and wait for its delivery."""
+        pending = self.lab.flush(self.cycle.sim_ns)
+        try:
+            self._publish_measurements(pending)
+            if self.lab.enabled and not self.measurement_pub.wait_for_all_acked(
+                    Duration(nanoseconds=int(LAB_ACK_TIMEOUT_S * NS))):
+                self.get_logger().warning("lab: not every subscriber acknowledged the last "
+                                          f"measurements within {LAB_ACK_TIMEOUT_S:g} s")
+        except Exception as error:  # noqa: BLE001 - the context may be shutting down
+            self.get_logger().warning(f"lab: last measurements not published: {error}")
 
     def _workpiece_id(self, n: int) -> str:
         return f"{self.press}-{self.session}-{n + 1:06d}"

@@ -12,7 +12,14 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature, WaitTimeCommand
+from deepforge_msgs.msg import (
+    GrainCorrection,
+    MicrostructureField,
+    PartMeasurement,
+    PressEvent,
+    SurfaceTemperature,
+    WaitTimeCommand,
+)
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -26,7 +33,8 @@ from deepforge_ros.nodes.common import qos_profile
 S = 1_000_000_000
 LISTEN = {topics.SURFACE_TEMPERATURE: SurfaceTemperature, topics.FIELDS: MicrostructureField,
           topics.WAIT_TIME_CMD: WaitTimeCommand, topics.PRESS_EVENTS: PressEvent,
-          topics.GROUND_TRUTH: MicrostructureField, topics.DIAGNOSTICS: DiagnosticArray}
+          topics.GROUND_TRUTH: MicrostructureField, topics.DIAGNOSTICS: DiagnosticArray,
+          topics.GRAIN_CORRECTION: GrainCorrection}
 
 
 class Probe:
@@ -100,6 +108,19 @@ class Probe:
 
     def command(self, command: Command) -> None:
         self.pubs[topics.WAIT_TIME_CMD.name].publish(convert.command_to_msg(command))
+
+    def publisher(self, topic: topics.Topic, msg_type: Any) -> Any:
+        """A publisher of ``topic`` with the contract's QoS, made once (soft sensor, lab)."""
+        if topic.name not in self.pubs:
+            self.pubs[topic.name] = self.node.create_publisher(msg_type, topic.name,
+                                                               qos_profile(topic.qos))
+        return self.pubs[topic.name]
+
+    def fields(self, msg: MicrostructureField) -> None:
+        self.publisher(topics.FIELDS, MicrostructureField).publish(msg)
+
+    def measurement(self, msg: PartMeasurement) -> None:
+        self.publisher(topics.PART_MEASUREMENTS, PartMeasurement).publish(msg)
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=2.0)

@@ -66,6 +66,33 @@ def test_rosbags_decodes_rclpy_cdr_with_schema_from_text() -> None:
     np.testing.assert_array_equal(decoded.planned_wait_times_s, [15.0, 20.0])
 
 
+def test_rosbags_decodes_the_measurement_and_correction_types() -> None:
+    from deepforge_msgs.msg import GrainCorrection, PartMeasurement
+
+    store = get_typestore(Stores.EMPTY)
+    for name in ("deepforge_msgs/msg/PartMeasurement", "deepforge_msgs/msg/GrainCorrection"):
+        store.register(get_types_from_msg(full_definition(name), name))
+    measurement = PartMeasurement(workpiece_id="wp-1", press_id="press1", method="ASTM E112",
+                                  measured_at_ns=-1 + 2**62, rows=[8, 20], cols=[0, 10],
+                                  grain_size_um=[31.5, 33.25])
+    decoded = store.deserialize_cdr(serialize_message(measurement),
+                                    "deepforge_msgs/msg/PartMeasurement")
+    assert (decoded.workpiece_id, decoded.press_id, decoded.method) == ("wp-1", "press1",
+                                                                        "ASTM E112")
+    assert decoded.measured_at_ns == 2**62 - 1
+    np.testing.assert_array_equal(decoded.rows, [8, 20])
+    np.testing.assert_array_equal(decoded.cols, [0, 10])
+    np.testing.assert_array_equal(decoded.grain_size_um, [31.5, 33.25])
+    correction = GrainCorrection(press_id="press1", bias_um=1.25, slope_um=-0.5, spread_um=1.5,
+                                 risk=0.05, margin_um=4.0, measurements=7,
+                                 last_workpiece_id="wp-1", last_residual_um=2.5, detail="ok")
+    decoded = store.deserialize_cdr(serialize_message(correction),
+                                    "deepforge_msgs/msg/GrainCorrection")
+    assert (decoded.bias_um, decoded.slope_um, decoded.spread_um, decoded.risk,
+            decoded.margin_um, decoded.measurements, decoded.last_workpiece_id,
+            decoded.last_residual_um) == (1.25, -0.5, 1.5, 0.05, 4.0, 7, "wp-1", 2.5)
+
+
 def test_unknown_type_fails_with_the_path_it_looked_for() -> None:
     from deepforge_ros.io.msgdefs import MessageDefinitionError
 

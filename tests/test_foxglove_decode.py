@@ -33,6 +33,7 @@ FOXGLOVE_DIR = Path(__file__).resolve().parent / "foxglove"
 DECODER = FOXGLOVE_DIR / "decode.mjs"
 MAX_LISTED = 64  # as decode.mjs: longer numeric arrays are compared by a hash of their values
 CANONICAL_NAN = np.array([np.nan]).view(np.uint64)[0]
+MAX_SAFE_INTEGER = 2**53 - 1  # JavaScript's Number.MAX_SAFE_INTEGER
 
 
 def canonical_number(value: float) -> float | str:
@@ -65,8 +66,8 @@ def canonical(value: Any) -> Any:
         return [canonical(v) for v in value]
     if isinstance(value, (bool, str)) or value is None:
         return value
-    if isinstance(value, int):
-        return value
+    if isinstance(value, int):  # an int64 beyond float64's exact range: decode.mjs's string
+        return value if abs(value) <= MAX_SAFE_INTEGER else str(value)
     if isinstance(value, (float, np.number)):
         return canonical_number(float(value))
     if dataclasses.is_dataclass(value):  # rosbags: also its __msgtype__ and the constants

@@ -1,6 +1,7 @@
 """The node graph across processes: plant, soft sensor, MPC and recorder nodes, each its own
 OS process, on this test run's isolated domain (conftest), one lockstep cycle of the paper's
-disturbance case, judged from the recorded bag."""
+disturbance case, judged from the recorded bag; the plant's simulated lab measures the part
+and the controller learns from it."""
 
 from __future__ import annotations
 
@@ -27,19 +28,21 @@ NODES = ("recorder", "mpc", "soft_sensor", "plant")
 EXPECTED_PER_CYCLE = {
     topics.PRESS_EVENTS.name: 11, topics.IR_IMAGE.name: 4, topics.SURFACE_TEMPERATURE.name: 3,
     topics.FIELDS.name: 3, topics.GROUND_TRUTH.name: 3, topics.WAIT_TIME_CMD.name: 3,
-    topics.GRAIN_SIZE_IMAGE.name: 3,
+    topics.GRAIN_SIZE_IMAGE.name: 3, topics.PART_MEASUREMENTS.name: 1,
 }
 
 
 def run_graph(root: Path, encoding: str = "32FC1") -> Path:
-    """One lockstep cycle of the paper's case; returns the bag directory."""
+    """One lockstep cycle of the paper's case, its part measured by the plant's lab; returns
+    the bag directory (the controller's correction state beside it, its own)."""
     bag = root / "bag"
     overrides = {
         "plant": {"mode": "lockstep", "scenario": "paper", "cycles": 1,
                   "image_encoding": encoding, "exit_when_done": True,
-                  "expected_nodes": ["soft_sensor", "mpc", "recorder"], "graph_wait_s": 60.0},
+                  "expected_nodes": ["soft_sensor", "mpc", "recorder"], "graph_wait_s": 60.0,
+                  "lab_every_n": 1},
         "soft_sensor": {"use_sim_time": True},
-        "mpc": {"use_sim_time": True},
+        "mpc": {"use_sim_time": True, "correction_file": str(root / "grain_correction.json")},
         "recorder": {"output_dir": str(bag)},
     }
     with NodeGraph(root / "logs", dict(os.environ), NAMESPACE, overrides) as graph:
@@ -134,6 +137,35 @@ def test_the_bag_decodes_with_rosbags_and_counts_match_what_was_published(
         assert types[absolute] == topics.topic_by_name(name).type
     assert counts[topics.CLOCK.name] == 7  # lockstep: a tick per transport, stroke and wait
     assert counts[topics.DIAGNOSTICS.name] >= 1
+
+
+def test_the_lab_measures_the_part_and_the_controller_learns_from_it(
+        bag_32fc1: Path, report: run_report.CycleReport) -> None:
+    """The plant's lab measures the true final field at every node of field A; the MPC
+    applies it against the soft sensor's y3 and the recorded correction says so."""
+    from deepforge_ros.control.correction import GrainCorrection
+    from deepforge_ros.graph import decode
+    from deepforge_ros.io.bag import bag_decoder
+
+    decoder = bag_decoder(bag_32fc1)
+    corrections = [decode.correction_from_msg(decoder(t, data))
+                   for name, t, data, _ in bag_messages(bag_32fc1)
+                   if name == topics.resolve(topics.GRAIN_CORRECTION.name, NAMESPACE)]
+    assert corrections[0].measurements == 0  # the prior at start, before the first decision
+    final = corrections[-1]
+    assert final.measurements == 1 and final.last_workpiece_id == report.workpiece_id
+    spec = MPCSettings().spec
+    truth = report.truth[3].data[layout.GRAIN_SIZE][spec.mask].max()
+    predicted = report.predicted[3].data[layout.GRAIN_SIZE][spec.mask].max()
+    assert final.last_residual_um == pytest.approx(float(truth) - float(predicted), abs=1e-4)
+    assert report.measured_max_grain_a_um == pytest.approx(float(truth))
+    assert report.measurement_residual_um == pytest.approx(final.last_residual_um)
+    assert report.correction is not None and report.correction.measurements == 0
+    state = GrainCorrection.load(bag_32fc1.parent / "grain_correction.json", NAMESPACE)
+    assert state.measurements == 1 and state.mean_um == pytest.approx(final.bias_um)
+    row = report.summary(spec)
+    assert row["measured"] and row["correction"]["margin_um"] == pytest.approx(
+        corrections[0].margin_um)
 
 
 def test_soft_sensor_fields_agree_with_the_ground_truth(report: run_report.CycleReport) -> None:

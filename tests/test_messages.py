@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from deepforge_msgs.msg import (
+    GrainCorrection,
     MicrostructureField,
+    PartMeasurement,
     PressEvent,
     SurfaceTemperature,
     WaitTimeCommand,
@@ -84,7 +86,38 @@ def _command() -> WaitTimeCommand:
     return msg
 
 
-@pytest.mark.parametrize("make", [_field, _event, _contour, _command])
+def _measurement() -> PartMeasurement:
+    msg = PartMeasurement()
+    msg.header.stamp.sec = 90_000
+    msg.header.frame_id = "lab"
+    msg.workpiece_id = "press1-000007"
+    msg.press_id = "press1"
+    msg.method = "ASTM E112 linear intercept"
+    msg.measured_at_ns = 1_797_000_000_123_456_789
+    msg.rows = [8, 10, 12]
+    msg.cols = [0, 5, 3]
+    msg.grain_size_um = [31.25, 33.5, 34.0]
+    return msg
+
+
+def _correction() -> GrainCorrection:
+    msg = GrainCorrection()
+    msg.header.stamp.sec = 90_001
+    msg.press_id = "press1"
+    msg.bias_um = 1.25
+    msg.slope_um = 0.5
+    msg.spread_um = 1.6
+    msg.risk = 0.1
+    msg.margin_um = 3.5
+    msg.measurements = 4
+    msg.last_workpiece_id = "press1-000007"
+    msg.last_residual_um = 2.0
+    msg.detail = "press1-000007: measured"
+    return msg
+
+
+@pytest.mark.parametrize("make", [_field, _event, _contour, _command, _measurement,
+                                  _correction])
 def test_cdr_round_trip(make) -> None:  # type: ignore[no-untyped-def]
     original = make()
     data = serialize_message(original)

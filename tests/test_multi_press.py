@@ -29,8 +29,10 @@ def test_three_presses_in_one_domain_do_not_cross_talk(tmp_path: Path) -> None:
                 "plant": {"mode": "lockstep", "scenario": "custom", "cycles": 1,
                           "exit_when_done": True, "graph_wait_s": 120.0,
                           "expected_nodes": ["soft_sensor", "mpc", "recorder"],
-                          **SCENARIO[press]},
-                "soft_sensor": {"use_sim_time": True}, "mpc": {"use_sim_time": True},
+                          "lab_every_n": 1, **SCENARIO[press]},  # every topic carries data
+                "soft_sensor": {"use_sim_time": True},
+                "mpc": {"use_sim_time": True,
+                        "correction_file": str(root / "grain_correction.json")},
                 "recorder": {"output_dir": str(root / "bag")}}, private_clock=True)
             graphs[press].start(["recorder", "mpc", "soft_sensor", "plant"])
         for graph in graphs.values():

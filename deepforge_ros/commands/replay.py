@@ -279,7 +279,8 @@ def _wait_for_subscribers(publishers: dict[str, Any], timeout_s: float
 # MPC's inputs and decisions (relative contract names, matched in any namespace).
 RERUN_TOPICS: tuple[str, ...] = (topics.IR_IMAGE.name, topics.PRESS_EVENTS.name,
                                  topics.SURFACE_TEMPERATURE.name, topics.FIELDS.name,
-                                 topics.WAIT_TIME_CMD.name, topics.GROUND_TRUTH.name)
+                                 topics.WAIT_TIME_CMD.name, topics.GROUND_TRUTH.name,
+                                 topics.PART_MEASUREMENTS.name, topics.GRAIN_CORRECTION.name)
 
 
 def recorded_inputs(reader: BagReader, names: Iterable[str] = RERUN_TOPICS

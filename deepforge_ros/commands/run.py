@@ -13,6 +13,14 @@ Commands are authenticated: each run gets a fresh Ed25519 key pair (``graph.auth
 signs with the private key (deleted after the run), the press trusts only the public key, which
 stays in the bag directory as ``controller.pub`` for the report and ``replay --rerun``.
 ``--param mpc.signing_key='""' --param plant.command_public_keys='""'`` runs unauthenticated.
+
+Learning from measured parts: ``--press NAME`` simulates a press of the variant suite instead
+of the nominal plant, ``--measure-every N`` lets the plant's simulated lab measure every N-th
+part (published ``--lab-delay D`` parts later) and ``--risk R`` is the controller's chance
+constraint. The controller's correction state is the run's own (``grain_correction.json`` in
+the bag directory) unless ``--param mpc.correction_file=...`` names one, so nothing a run
+learned leaks into the next. The report gives per part the correction in force at its first
+decision and which parts were measured.
 """
 
 from __future__ import annotations
@@ -75,6 +83,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the IR camera's topic, for every node that uses it (the plant's "
                         "simulated camera, the soft sensor, the recorder), like the launch "
                         f"file's camera_topic:= (default {CAMERA_TOPIC})")
+    parser.add_argument("--press", default="nominal", choices=press_choices(),
+                        help="the press simulated: the nominal plant or a press of the variant "
+                        "suite (sets plant.press; default nominal)")
+    parser.add_argument("--measure-every", type=int, default=0, metavar="N",
+                        help="the plant's simulated lab measures every N-th part's true grain "
+                        "size in field A (plant.lab_every_n; default 0: no lab)")
+    parser.add_argument("--lab-delay", type=int, default=0, metavar="D",
+                        help="a part's measurement arrives when D more parts are done, or at "
+                        "the end of the run (plant.lab_delay_parts; default 0)")
+    parser.add_argument("--risk", type=float, default=None, metavar="R",
+                        help="the controller's risk of a part above the limit, in [1e-4, 0.5], "
+                        "under the correction learned from measured parts; 0 = the spec's "
+                        "fixed margin (mpc.risk; default the parameter file's)")
     parser.add_argument("--bags", default="bags", help="where the run's bag directory goes")
     parser.add_argument("--param", action="append", default=[], metavar="NODE.NAME=VALUE",
                         help="any node parameter, e.g. plant.ir_noise_k=3.0 (YAML value)")
@@ -83,6 +104,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plot", action="store_true", help="skip the summary PNG")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON (only "
                         "JSON on stdout; progress and errors go to stderr)")
+
+
+def press_choices() -> list[str]:
+    """``nominal`` and the presses of the variant suite (``sim_plant.variation.VARIANTS``)."""
+    from sim_plant.variation import VARIANTS
+
+    return ["nominal", *VARIANTS]
+
+
+CORRECTION_FILE = "grain_correction.json"  # the run's correction state, in its bag directory
 
 
 def parse_param(text: str) -> tuple[str, str, Any]:
@@ -138,13 +169,21 @@ def run(args: argparse.Namespace) -> int:
         "plant": {"mode": args.mode, "real_time_factor": float(args.rtf),
                   "scenario": args.scenario, "cycles": cycles,
                   "image_encoding": args.image_encoding, "exit_when_done": True,
-                  "expected_nodes": ["soft_sensor", "mpc", "recorder"]},
+                  "expected_nodes": ["soft_sensor", "mpc", "recorder"], "press": args.press,
+                  "lab_every_n": int(args.measure_every),
+                  "lab_delay_parts": int(args.lab_delay)},
         "soft_sensor": {"use_sim_time": True, "checkpoint": args.checkpoint},
         "mpc": {"use_sim_time": True, "checkpoint": args.checkpoint,
                 "optimizer": args.optimizer},
         "recorder": {},
     }
+    if args.risk is not None:
+        overrides["mpc"]["risk"] = float(args.risk)
     try:
+        if args.measure_every < 0 or args.lab_delay < 0:
+            raise ValueError("--measure-every and --lab-delay must be >= 0")
+        if args.risk is not None and not (args.risk == 0.0 or 1e-4 <= args.risk <= 0.5):
+            raise ValueError(f"--risk {args.risk:g}: must be 0 or in [1e-4, 0.5]")
         for text in args.param:
             node, name, value = parse_param(text)
             if node not in overrides:
@@ -161,14 +200,19 @@ def run(args: argparse.Namespace) -> int:
     run_id = new_run_id()
     bag_dir = Path(args.bags).resolve() / run_id
     overrides["recorder"]["output_dir"] = str(bag_dir)
+    # The run's own correction state (a run must not learn from another's parts).
+    overrides["mpc"].setdefault("correction_file", str(bag_dir / CORRECTION_FILE))
     log_dir = bag_dir.parent / f".{run_id}-logs"
     private_key, public_key, _ = auth.generate_key_pair(log_dir / "keys")
     for node, name, value in (("mpc", "signing_key", str(private_key)),
                               ("plant", "command_public_keys", str(public_key))):
         overrides[node].setdefault(name, value)  # --param may have set them (or "")
     domain, lock = claim_domain()
-    print(f"run {run_id}: scenario {args.scenario}, {cycles} cycle(s), {args.mode}"
-          f"{f' x{args.rtf:g}' if args.mode == 'realtime' else ''}, ROS_DOMAIN_ID {domain} "
+    lab = (f", lab every {args.measure_every} part(s) (delay {args.lab_delay})"
+           if args.measure_every else "")
+    print(f"run {run_id}: scenario {args.scenario}, {cycles} cycle(s), press {args.press}{lab}, "
+          f"{args.mode}{f' x{args.rtf:g}' if args.mode == 'realtime' else ''}, "
+          f"ROS_DOMAIN_ID {domain} "
           f"(loopback), bag {bag_dir}", file=sys.stderr if args.json else sys.stdout,
           flush=True)
     graph = NodeGraph(log_dir, isolated_env(domain), args.namespace, overrides, remaps)
@@ -184,7 +228,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"deepforge run: plant_node exited with {exit_code}:\n"
                   f"{graph.processes['plant'].output()[-2000:]}", file=sys.stderr)
             code = 1
-        time.sleep(0.5)  # the last messages reach the recorder
+        # The last messages reach the recorder (and the last measurements' corrections it).
+        time.sleep(1.5 if args.measure_every else 0.5)
     except KeyboardInterrupt:
         code = 130
     finally:

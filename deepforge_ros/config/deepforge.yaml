@@ -33,6 +33,9 @@
     press: nominal            # the press simulated: nominal | a press of the variant suite
                               # (sim_plant.variation.VARIANTS, e.g. grain-growth-2x)
     command_public_keys: ""   # controller public key file(s), comma-separated; "" = unsigned ok
+    lab_every_n: 0            # simulated lab: measure every N-th finished part (0 = no lab)
+    lab_delay_parts: 0        # a part's measurement is published when N more parts are done
+    lab_method: "simulated metallography (FE plant, all field-A nodes)"
 
 /**/soft_sensor:
   ros__parameters:
@@ -76,6 +79,10 @@
     num_threads: 1
     diagnostics_period_s: 1.0
     signing_key: ""           # private key file (mode 0600) the commands are signed with; "" = none
+    risk: 0.1                 # P(largest grain in field A > limit) <= risk, under the correction
+                              # learned from measured parts; 0 = the spec's fixed safety margin
+    press_id: ""              # the press the correction belongs to; "" = the namespace (press1)
+    correction_file: ""       # "" = $ROS_HOME/deepforge/grain_correction_<press_id>.json
 
 /**/recorder:
   ros__parameters:

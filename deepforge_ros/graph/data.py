@@ -150,3 +150,36 @@ class Command:
     key_id: str = ""
     sequence: int = 0
     signature: bytes = b""
+
+
+@dataclass(frozen=True)
+class CorrectionStatus:
+    """The controller's run-to-run correction of a press, as published (``GrainCorrection``).
+
+    Attributes:
+        stamp_ns: the controller's clock when the correction changed.
+        press_id: the press it belongs to.
+        bias_um: the learned bias (measured - predicted largest grain size in field A) of a
+            part with the reference last wait wt_3 (``control.correction.W_REF_S``).
+        slope_um: how the bias changes per ``control.correction.W_SCALE_S`` more last wait.
+        spread_um: the predictive spread of the next part's residual (at the reference wait).
+        risk: the controller's risk of a part above the limit; 0 = the spec's fixed margin.
+        margin_um: the margin below the limit the controller plans with at that risk (at the
+            reference wait).
+        measurements: measured parts behind it.
+        last_workpiece_id: the part of the latest applied measurement ("" = none).
+        last_residual_um: its residual (NaN = none).
+        detail: one line: what changed, the state file, any problem saving it.
+    """
+
+    stamp_ns: int
+    press_id: str
+    bias_um: float
+    slope_um: float
+    spread_um: float
+    risk: float
+    margin_um: float
+    measurements: int
+    last_workpiece_id: str = ""
+    last_residual_um: float = float("nan")
+    detail: str = ""

@@ -14,7 +14,17 @@ from typing import Any
 import numpy as np
 
 from deepforge_ros import layout
-from deepforge_ros.graph.data import Command, Contour, Event, Fields, Phase, Source, Uncertainty
+from deepforge_ros.control.correction import Measurement, MeasurementError
+from deepforge_ros.graph.data import (
+    Command,
+    Contour,
+    CorrectionStatus,
+    Event,
+    Fields,
+    Phase,
+    Source,
+    Uncertainty,
+)
 
 NS = 1_000_000_000
 
@@ -99,5 +109,33 @@ def command_from_msg(msg: Any) -> Command:
                    signature=bytes(getattr(msg, "signature", b"")))
 
 
-__all__ = ["NS", "command_from_msg", "contour_from_msg", "event_from_msg", "fields_from_msg",
-           "stamp_ns"]
+def measurement_from_msg(msg: Any) -> Measurement:
+    """Decode a ``PartMeasurement`` message into a checked ``Measurement``.
+
+    Raises:
+        MeasurementError: (a ``ValueError``) with a one-line reason: positions and grain sizes
+            of different lengths, a node outside the grid, a grain size that is not one
+            (NaN, outside 1-1000 um), a node measured twice, ...
+    """
+    try:
+        rows = tuple(int(r) for r in msg.rows)
+        cols = tuple(int(c) for c in msg.cols)
+        values = tuple(float(v) for v in msg.grain_size_um)
+        measurement = Measurement(str(msg.workpiece_id), rows, cols, values, str(msg.method),
+                                  int(msg.measured_at_ns), str(msg.press_id))
+    except (AttributeError, TypeError, ValueError) as error:
+        raise MeasurementError(f"malformed part measurement: {error}") from None
+    return measurement.validated()
+
+
+def correction_from_msg(msg: Any) -> CorrectionStatus:
+    """Decode a ``GrainCorrection`` message."""
+    return CorrectionStatus(stamp_ns(msg.header.stamp), msg.press_id, float(msg.bias_um),
+                            float(msg.slope_um), float(msg.spread_um), float(msg.risk),
+                            float(msg.margin_um),
+                            int(msg.measurements), msg.last_workpiece_id,
+                            float(msg.last_residual_um), msg.detail)
+
+
+__all__ = ["NS", "command_from_msg", "contour_from_msg", "correction_from_msg",
+           "event_from_msg", "fields_from_msg", "measurement_from_msg", "stamp_ns"]

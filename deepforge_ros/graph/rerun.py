@@ -14,16 +14,23 @@ waits in the recorded ``WAIT_END`` events against the controller's recorded comm
 those whose signature verifies, when the controller's public key is given), with every
 command the press rejected. ``applied_as_commanded`` is false on any difference, rejection or
 foreign command.
+
+Measured parts: the recorded ``quality/part_measurements`` update the controller's correction
+as they did in the run (``graph.learning.CorrectionKeeper``, in memory), from the prior: a run
+of ``deepforge run`` starts from its own, empty state. The controller's risk is the one its
+recorded ``deepforge/grain_correction`` states (0: the fixed margin), from then on.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from deepforge_ros.control.correction import GrainCorrection, MeasurementError
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
 from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit
@@ -31,6 +38,7 @@ from deepforge_ros.graph.auth import PublicKeys
 from deepforge_ros.graph.data import Command, Contour, Fields, Frame, Source
 from deepforge_ros.graph.decider import Decider
 from deepforge_ros.graph.estimator import Estimator, Predictor
+from deepforge_ros.graph.learning import CorrectionKeeper, press_id_of
 from deepforge_ros.ir import ContourExtractionSettings
 from deepforge_ros.ir.image import ImageDecodeError, decode_temperature_image
 
@@ -42,6 +50,7 @@ class _Press:
     estimator: Estimator
     decider: Decider
     audit: CommandAudit
+    keeper: CorrectionKeeper
     recorded_commands: dict[tuple[str, int], Command] = field(default_factory=dict)
     recorded_contours: dict[tuple[str, int], Contour] = field(default_factory=dict)
     recorded_fields: dict[tuple[str, int], Fields] = field(default_factory=dict)
@@ -85,10 +94,14 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
 
     def press(namespace: str) -> _Press:
         if namespace not in presses:
+            fixed = s.mpc.spec.grain_size_limit_um - s.mpc.limit_um
+            keeper = CorrectionKeeper(GrainCorrection(press_id_of(namespace)), None, s.mpc.spec,
+                                      s.mpc.risk, fixed)
             presses[namespace] = _Press(
                 Estimator(predictor, s.extraction),
-                Decider(WaitTimeMPC(predictor, s.mpc), predictor.model_id),
-                CommandAudit(public_keys))
+                Decider(WaitTimeMPC(predictor, s.mpc, correction=keeper.correction),
+                        predictor.model_id),
+                CommandAudit(public_keys), keeper)
         return presses[namespace]
 
     def feed(p: _Press, contours: list[Contour], fields: list[Fields]) -> None:
@@ -98,6 +111,7 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
                 p.commands[(command.workpiece_id, command.stroke_index)] = command
         for item in fields:
             p.fields[(item.workpiece_id, item.stroke_index)] = item
+            p.keeper.on_fields(item)
 
     for namespace, name, msg, log_ns in messages:
         p = press(namespace)
@@ -119,6 +133,16 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
             feed(p, contours, fields)
             for command in p.decider.on_event(event):
                 p.commands[(command.workpiece_id, command.stroke_index)] = command
+            p.keeper.on_event(event)
+        elif name == topics.GRAIN_CORRECTION.name:  # the risk the controller planned at
+            status = decode.correction_from_msg(msg)
+            risk = None if status.risk == 0.0 else float(status.risk)
+            if risk != p.decider.mpc.settings.risk:
+                p.decider.mpc.settings = replace(p.decider.mpc.settings, risk=risk)
+                p.keeper.risk = risk
+        elif name == topics.PART_MEASUREMENTS.name:
+            with contextlib.suppress(MeasurementError):  # refused by the controller too
+                p.keeper.on_measurement(decode.measurement_from_msg(msg), log_ns)
         elif name == topics.WAIT_TIME_CMD.name:
             command = decode.command_from_msg(msg)
             if p.audit.on_command(command):

@@ -73,6 +73,16 @@ GRAIN_SIZE_IMAGE = Topic("deepforge/grain_size_image", "sensor_msgs/msg/Image", 
 # like the per-stroke results, so that a recorder matched a moment late still has every reading.
 DIE_TEMPERATURE = Topic("press/die_temperature", "sensor_msgs/msg/Temperature", RESULTS,
                         "the lower die's thermocouple (a point near the die face), C, at s0..s3")
+# Measured parts (metallography, hours after the part was forged): kept by their publisher, so
+# a controller that starts or is matched later still receives what the lab sent.
+MEASUREMENTS_QOS = QosSpec("reliable", "transient_local", 50)
+PART_MEASUREMENTS = Topic("quality/part_measurements", "deepforge_msgs/msg/PartMeasurement",
+                          MEASUREMENTS_QOS,
+                          "grain sizes measured on finished parts (the lab, `deepforge measure`)")
+# The controller's correction learned from them, kept like the per-stroke results: a recorder
+# matched after the controller started still gets the state it started from.
+GRAIN_CORRECTION = Topic("deepforge/grain_correction", "deepforge_msgs/msg/GrainCorrection",
+                         RESULTS, "the MPC's learned grain-size bias and planning margin")
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE,
                     "inference and solve times, model id, fallbacks, stale inputs")
 CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", CLOCK_QOS,
@@ -81,7 +91,8 @@ CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", CLOCK_QOS,
 # What the soft sensor node publishes (the press waits for these publishers before a cycle).
 SOFT_SENSOR_OUTPUTS: tuple[Topic, ...] = (SURFACE_TEMPERATURE, FIELDS, GRAIN_SIZE_IMAGE)
 TOPICS: tuple[Topic, ...] = (IR_IMAGE, PRESS_EVENTS, SURFACE_TEMPERATURE, FIELDS, WAIT_TIME_CMD,
-                             GROUND_TRUTH, GRAIN_SIZE_IMAGE, DIE_TEMPERATURE, DIAGNOSTICS, CLOCK)
+                             GROUND_TRUTH, GRAIN_SIZE_IMAGE, DIE_TEMPERATURE, PART_MEASUREMENTS,
+                             GRAIN_CORRECTION, DIAGNOSTICS, CLOCK)
 
 # Node names (the executables are <name>_node; see deepforge_ros/executables.py).
 PLANT_NODE = "plant"

@@ -14,6 +14,12 @@ Latency here is the recorder's receive time of the command for wait k minus that
 STROKE_START k event: event delivery, contour extraction, the MPC's solve and the command's
 delivery, all timed by one clock in one process.
 
+Learning from measured parts: the controller's correction (``deepforge/grain_correction``)
+in force at a part's first decision is the last one the recorder received before that
+decision's command (both timed by the recorder's clock); a part is measured when a
+``quality/part_measurements`` message names it, and its residual is that of the correction
+that applied it.
+
 The waits the press applied are checked against the controller's commands
 (``deepforge_ros.graph.audit``): with the controller's public key only the commands whose
 signature verifies count as the controller's; every difference, every command the press
@@ -32,10 +38,11 @@ import numpy as np
 import numpy.typing as npt
 
 from deepforge_ros import layout
+from deepforge_ros.control.correction import MeasurementError
 from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit, format_audit
 from deepforge_ros.graph.auth import PublicKeys
-from deepforge_ros.graph.data import Command, Event, Fields, Phase, Source
+from deepforge_ros.graph.data import Command, CorrectionStatus, Event, Fields, Phase, Source
 from deepforge_ros.io.bag.decoding import MessageDecoder
 from deepforge_ros.spec import PartSpec, load_spec
 
@@ -65,6 +72,10 @@ class CycleReport:
     die_thermocouple_c: list[float] = field(default_factory=list)  # s0..s3, in stamp order
     quenched: bool = False
     aborted: bool = False
+    command_log_ns: dict[int, int] = field(default_factory=dict)  # the decisions' log times
+    correction: CorrectionStatus | None = None  # in force at the first decision
+    measured_max_grain_a_um: float | None = None  # the lab's largest grain size in field A
+    measurement_residual_um: float | None = None  # measured - predicted, when applied
 
     def summary(self, spec: PartSpec) -> dict[str, Any]:
         """JSON-ready row of the report: waits, commands, latencies, verdict and sensor errors.
@@ -92,6 +103,13 @@ class CycleReport:
             "die_thermocouple_c": list(self.die_thermocouple_c),
             "quenched": self.quenched, "aborted": self.aborted,
         }
+        corr = self.correction
+        out["correction"] = None if corr is None else {
+            "bias_um": corr.bias_um, "slope_um": corr.slope_um, "spread_um": corr.spread_um,
+            "risk": corr.risk, "margin_um": corr.margin_um, "measurements": corr.measurements}
+        out["measured"] = self.measured_max_grain_a_um is not None
+        out["measured_max_grain_a_um"] = self.measured_max_grain_a_um
+        out["measurement_residual_um"] = self.measurement_residual_um
         if final_true is not None:
             grain = final_true.data[layout.GRAIN_SIZE]
             out["true_max_grain_a_um"] = float(grain[spec.mask].max())
@@ -126,6 +144,9 @@ class PressReport:
     counts: dict[str, int] = field(default_factory=dict)
     audit: CommandAudit = field(default_factory=CommandAudit)
     die_readings: list[tuple[int, float]] = field(default_factory=list)  # (stamp ns, C)
+    corrections: list[tuple[int, CorrectionStatus]] = field(default_factory=list)  # (log ns, )
+    measurements_refused: int = 0  # recorded measurements that do not decode (malformed)
+    measurements_unknown: int = 0  # recorded measurements of parts not in the run
 
 
 def read_run(messages: Iterable[tuple[str, str, bytes, int]],
@@ -143,6 +164,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
     """
     decode_message = decoder or MessageDecoder()
     presses: dict[str, PressReport] = {}
+    spec = load_spec()
     for topic_name, type_name, cdr, log_ns in messages:
         split = topics.split_name(topic_name)
         if split is None or split[1].startswith("/"):
@@ -154,10 +176,31 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
         press.counts[name] = press.counts.get(name, 0) + 1
         if name not in (topics.PRESS_EVENTS.name, topics.WAIT_TIME_CMD.name,
                         topics.FIELDS.name, topics.GROUND_TRUTH.name,
-                        topics.DIE_TEMPERATURE.name):
+                        topics.DIE_TEMPERATURE.name, topics.GRAIN_CORRECTION.name,
+                        topics.PART_MEASUREMENTS.name):
             continue
         msg = decode_message(type_name, cdr)
-        if name == topics.DIE_TEMPERATURE.name:
+        if name == topics.GRAIN_CORRECTION.name:
+            status = decode.correction_from_msg(msg)
+            press.corrections.append((log_ns, status))
+            applied = press.cycles.get(status.last_workpiece_id)  # a part of this run only
+            if applied is not None and math.isfinite(status.last_residual_um):
+                applied.measurement_residual_um = status.last_residual_um
+        elif name == topics.PART_MEASUREMENTS.name:
+            try:
+                measurement = decode.measurement_from_msg(msg)
+            except MeasurementError:
+                press.measurements_refused += 1
+                continue
+            measured = press.cycles.get(measurement.workpiece_id)  # a part of this run only
+            if measured is None:
+                press.measurements_unknown += 1
+                continue
+            inside = [v for r, c, v in zip(measurement.rows, measurement.cols,
+                                           measurement.grain_size_um, strict=True)
+                      if spec.mask[r, c]]
+            measured.measured_max_grain_a_um = max(inside) if inside else math.nan
+        elif name == topics.DIE_TEMPERATURE.name:
             press.die_readings.append((decode.stamp_ns(msg.header.stamp),
                                        float(msg.temperature)))
         elif name == topics.PRESS_EVENTS.name:
@@ -172,6 +215,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
                                             CycleReport(command.workpiece_id))
             k = command.stroke_index
             cycle.commands.setdefault(k, command)  # the first command for a wait is the decision
+            cycle.command_log_ns.setdefault(k, log_ns)
             if k in cycle.stroke_start_log_ns and k not in cycle.latency_ms:
                 cycle.latency_ms[k] = (log_ns - cycle.stroke_start_log_ns[k]) / 1e6
         else:
@@ -181,7 +225,19 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
             target[fields.stroke_index] = fields
     for press in presses.values():
         _assign_die_readings(press)
+        _assign_corrections(press)
     return presses
+
+
+def _assign_corrections(press: PressReport) -> None:
+    """Give every cycle the correction last received before its first decision."""
+    times = [t for t, _ in press.corrections]
+    for cycle in press.cycles.values():
+        if not cycle.command_log_ns:
+            continue
+        i = bisect.bisect_right(times, min(cycle.command_log_ns.values())) - 1
+        if i >= 0:
+            cycle.correction = press.corrections[i][1]
 
 
 def _assign_die_readings(press: PressReport) -> None:
@@ -232,6 +288,9 @@ def summarize(presses: dict[str, PressReport], spec: PartSpec | None = None) -> 
             "spec_met": sum(bool(c.get("spec_met")) for c in cycles),
             "latency_ms": _stats(latencies),
             "commands_audit": audit,
+            "measurements": {"parts": sum(c["measured"] for c in cycles),
+                             "malformed": press.measurements_refused,
+                             "unknown_parts": press.measurements_unknown},
         }
     return out
 
@@ -253,7 +312,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         width = max([9, *(len(c["workpiece_id"]) for c in press["cycles"])])
         lines.append(f"  {'workpiece':<{width}} waits applied (s)   commanded (s)      "
                      "grain A: MPC pred / soft sensor (bound) / true (um)  spec  alarm  "
-                     "latency (ms)    die TC s0..s3 (C)")
+                     "latency (ms)    die TC s0..s3 (C)      correction bias/margin (um)  "
+                     "measured (residual um)")
         for c in press["cycles"]:
             applied = "/".join(_fmt(w) for w in c["waits_applied_s"])
             commanded = "/".join(_fmt(w) for w in c["waits_commanded_s"])
@@ -267,12 +327,28 @@ def format_summary(summary: dict[str, Any]) -> str:
                 f"{'met ' if c.get('spec_met') else 'MISS'}  "
                 f"{ {True: 'YES', False: 'no', None: '-'}[c.get('mismatch_alarm')]:<5}  "
                 f"{'/'.join(_fmt(v, 0) for v in c['latency_ms']):<15} "
-                f"{'/'.join(_fmt(v, 0) for v in c.get('die_thermocouple_c', [])) or '-'}")
+                f"{'/'.join(_fmt(v, 0) for v in c.get('die_thermocouple_c', [])) or '-':<22} "
+                f"{_fmt_correction(c.get('correction')):<28} {_fmt_measured(c)}")
             if c["fallbacks"]:
                 lines.append(f"    {c['fallbacks']} fallback plan(s)")
         if "commands_audit" in press:
             lines += format_audit(press["commands_audit"])
     return "\n".join(lines)
+
+
+def _fmt_correction(correction: dict[str, Any] | None) -> str:
+    """``+0.42 / 2.31`` (bias / margin, um), "-" without a recorded correction."""
+    if not correction:
+        return "-"
+    return f"{correction['bias_um']:+.2f} / {correction['margin_um']:.2f}"
+
+
+def _fmt_measured(cycle: dict[str, Any]) -> str:
+    """``yes (+1.20)`` (the residual once applied), ``yes (not applied)``, or ``-``."""
+    if not cycle.get("measured"):
+        return "-"
+    residual = cycle.get("measurement_residual_um")
+    return f"yes ({residual:+.2f})" if residual is not None else "yes (not applied)"
 
 
 def _fmt(value: float | None, digits: int = -1) -> str:
@@ -299,6 +375,17 @@ def wait_source(cycle: CycleReport, k: int) -> str:
     if "forced" in cycle.wait_sources.get(k, ""):
         return "forced"
     return "default" if cycle.default_waits.get(k) else "mpc"
+
+
+def _learning_note(cycle: CycleReport) -> str:
+    """The correction at the part's first decision and whether the part was measured."""
+    c = cycle.correction
+    text = ("correction -" if c is None else
+            f"correction: bias {c.bias_um:+.2f}, margin {c.margin_um:.2f} um")
+    if cycle.measured_max_grain_a_um is not None:
+        residual = cycle.measurement_residual_um
+        text += ("; measured" if residual is None else f"; measured ({residual:+.2f} um)")
+    return text
 
 
 def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None = None) -> Any:
@@ -389,9 +476,9 @@ def plot_run(path: Any, presses: dict[str, PressReport], spec: PartSpec | None =
         ax_wait.grid(axis="y", alpha=0.3)
         ax_wait.set_title("waits: applied (bar), MPC's command (black line)", fontsize=8)
         scenario = cycle.scenario if len(cycle.scenario) <= 44 else cycle.scenario[:43] + "~"
-        ax_true.annotate(f"{cycle.workpiece_id}\n{scenario}", (-0.3, 0.5),
-                         xycoords="axes fraction", rotation=90, ha="center", va="center",
-                         fontsize=8)
+        ax_true.annotate(f"{cycle.workpiece_id}\n{scenario}\n{_learning_note(cycle)}",
+                         (-0.34, 0.5), xycoords="axes fraction", rotation=90, ha="center",
+                         va="center", fontsize=7)
     handles = [*plots.legend_handles(spec),
                *(Patch(color=WAIT_COLORS[s], label=WAIT_LABELS[s]) for s in WAIT_COLORS),
                Line2D([], [], linestyle="none", marker="_", markersize=14,

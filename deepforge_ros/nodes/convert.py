@@ -8,14 +8,23 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from builtin_interfaces.msg import Time
-from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature, WaitTimeCommand
+from deepforge_msgs.msg import (
+    GrainCorrection,
+    MicrostructureField,
+    PartMeasurement,
+    PressEvent,
+    SurfaceTemperature,
+    WaitTimeCommand,
+)
 from sensor_msgs.msg import Image
 
 from deepforge_ros import layout
+from deepforge_ros.control.correction import Measurement
 from deepforge_ros.graph.data import (
     DETAIL_MAX_CHARS,
     Command,
     Contour,
+    CorrectionStatus,
     Event,
     Fields,
 )
@@ -23,8 +32,10 @@ from deepforge_ros.graph.decode import (  # noqa: F401  (re-exported: one place 
     NS,
     command_from_msg,
     contour_from_msg,
+    correction_from_msg,
     event_from_msg,
     fields_from_msg,
+    measurement_from_msg,
     stamp_ns,
 )
 from deepforge_ros.ir.image import encode_raw_counts
@@ -116,6 +127,45 @@ def command_to_msg(command: Command, frame_id: str = "press") -> WaitTimeCommand
     msg.key_id = command.key_id
     msg.sequence = command.sequence
     msg.signature = command.signature
+    return msg
+
+
+def measurement_to_msg(measurement: Measurement, stamp: int = 0,
+                       frame_id: str = "lab") -> PartMeasurement:
+    """Encode a part measurement as a ``PartMeasurement`` message, checked first.
+
+    Raises:
+        MeasurementError: (a ``ValueError``) the measurement is invalid, with the reason.
+    """
+    m = measurement.validated()
+    msg = PartMeasurement()
+    msg.header.stamp = to_stamp(stamp)
+    msg.header.frame_id = frame_id
+    msg.workpiece_id = m.workpiece_id
+    msg.press_id = m.press_id
+    msg.method = m.method
+    msg.measured_at_ns = int(m.measured_at_ns)
+    msg.rows = array.array("B", m.rows)
+    msg.cols = array.array("B", m.cols)
+    msg.grain_size_um = array.array("d", m.grain_size_um)
+    return msg
+
+
+def correction_to_msg(status: CorrectionStatus, frame_id: str = "press") -> GrainCorrection:
+    """Encode the controller's correction as a ``GrainCorrection`` message."""
+    msg = GrainCorrection()
+    msg.header.stamp = to_stamp(status.stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.press_id = status.press_id
+    msg.bias_um = float(status.bias_um)
+    msg.slope_um = float(status.slope_um)
+    msg.spread_um = float(status.spread_um)
+    msg.risk = float(status.risk)
+    msg.margin_um = float(status.margin_um)
+    msg.measurements = int(status.measurements)
+    msg.last_workpiece_id = status.last_workpiece_id
+    msg.last_residual_um = float(status.last_residual_um)
+    msg.detail = status.detail[:DETAIL_MAX_CHARS]
     return msg
 
 

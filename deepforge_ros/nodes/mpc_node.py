@@ -1,9 +1,19 @@
 """``mpc_node``: contours + press events in, wait-time commands out.
 
-Subscribes ``deepforge/surface_temperature``, ``press/events`` and ``deepforge/fields``;
-publishes ``press/wait_time_cmd`` (the wait to apply now, the whole remaining plan, predicted
-cost and grain size, solve time, model id, fallback flag) and ``/diagnostics``. The logic is
+Subscribes ``deepforge/surface_temperature``, ``press/events``, ``deepforge/fields`` and
+``quality/part_measurements``; publishes ``press/wait_time_cmd`` (the wait to apply now, the
+whole remaining plan, predicted cost and grain size, solve time, model id, fallback flag),
+``deepforge/grain_correction`` and ``/diagnostics``. The logic is
 ``deepforge_ros.graph.decider.Decider`` over ``WaitTimeMPC``; this file only adapts it to ROS.
+
+Learning from measured parts (``deepforge_ros.graph.learning.CorrectionKeeper`` over
+``control.correction``): the soft sensor's final prediction y3 of every part is kept, each
+measured part updates the press's grain-size bias, and with ``risk`` > 0 the controller plans
+against the limit minus the margin that keeps P(a part above the limit) <= ``risk``. The state
+lives in ``correction_file`` (default ``$ROS_HOME/deepforge/grain_correction_<press_id>.json``),
+read at start (a corrupt one is moved aside, the prior is used) and rewritten atomically after
+every change; ``deepforge/grain_correction`` gives the correction at start and after every
+change. A refused measurement or a failed save is a warning on ``/diagnostics``.
 
 With ``signing_key`` (an Ed25519 private key file, mode 0600: ``deepforge keys generate``) every
 command is signed (``deepforge_ros.graph.auth``): key id, sequence number and signature, which
@@ -15,19 +25,46 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from deepforge_msgs.msg import MicrostructureField, PressEvent, SurfaceTemperature, WaitTimeCommand
+from deepforge_msgs.msg import (
+    GrainCorrection,
+    MicrostructureField,
+    PartMeasurement,
+    PressEvent,
+    SurfaceTemperature,
+    WaitTimeCommand,
+)
 
 from deepforge_ros import layout
+from deepforge_ros.control.correction import RISK_RANGE, MeasurementError
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
 from deepforge_ros.graph import topics
 from deepforge_ros.graph.auth import CommandSigner
 from deepforge_ros.graph.data import Command
 from deepforge_ros.graph.decider import Decider
+from deepforge_ros.graph.learning import (
+    CorrectionKeeper,
+    Outcome,
+    default_correction_file,
+    press_id_of,
+)
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.nodes import convert
 from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node, usage
 from deepforge_ros.nodes.event_sources import EventSourceMonitor
 from deepforge_ros.spec import DEFAULT_SPEC_FILE, load_spec
+
+
+def _risk_problem(value: object) -> str | None:
+    if isinstance(value, int | float) and not isinstance(value, bool) and (
+            value == 0.0 or value >= RISK_RANGE[0]):
+        return None
+    return f"must be 0 (fixed margin) or at least {RISK_RANGE[0]:g}, got {value!r}"
+
+
+def risk_of(value: float) -> float | None:
+    """The ``risk`` parameter as ``MPCSettings.risk``: 0 -> None (the fixed margin)."""
+    return None if float(value) == 0.0 else float(value)
+
 
 PARAMS = (
     Param("checkpoint", "soft sensor checkpoint the controller plans with; empty = shipped "
@@ -52,6 +89,15 @@ PARAMS = (
     Param("diagnostics_period_s", "period of the /diagnostics status", 0.1, 60.0),
     Param("signing_key", "Ed25519 private key file (mode 0600) to sign every command with; "
           "empty = unsigned commands", read_only=True),
+    Param("risk", "chance constraint: plans keep P(largest grain size in field A > limit) <= "
+          f"risk under the correction learned from measured parts, in [{RISK_RANGE[0]:g}, "
+          f"{RISK_RANGE[1]:g}]; 0 = the spec's fixed safety margin (with use_margin)",
+          0.0, RISK_RANGE[1], check=_risk_problem),
+    Param("press_id", "the press the correction belongs to; empty = the namespace "
+          "(/press1 -> press1; the root: press)", read_only=True),
+    Param("correction_file", "state file of the correction learned from measured parts; "
+          "empty = $ROS_HOME/deepforge/grain_correction_<press_id>.json (ROS_HOME default "
+          "~/.ros)", read_only=True),
 )
 
 
@@ -65,23 +111,37 @@ class MPCNode(DeepForgeNode):
         self.sensor = SoftSensor.load(self.param("checkpoint") or None,
                                       num_threads=int(self.param("num_threads")))
         self.spec = load_spec(self.param("spec_file") or DEFAULT_SPEC_FILE)
-        self.decider = Decider(WaitTimeMPC(self.sensor, self._settings(self.values())),
+        settings = self._settings(self.values())
+        self.press_id = str(self.param("press_id")) or press_id_of(self.get_namespace())
+        path = str(self.param("correction_file")) or default_correction_file(self.press_id)
+        self.keeper, note = CorrectionKeeper.open(path, self.press_id, self.spec,
+                                                  settings.risk, self._fixed_margin(settings))
+        if note:
+            self.get_logger().warning(note)
+        self.decider = Decider(WaitTimeMPC(self.sensor, settings,
+                                           correction=self.keeper.correction),
                                self.sensor.model_id)
         self.counts = {"commands": 0, "fallbacks": 0, "events_ignored": 0}
         self.sources = EventSourceMonitor(self, self.decider.tracker)  # flood, second press
         self.last: Command | None = None
         self.predicted_final: dict[str, float] = {}
         self.pub = self.publisher(topics.WAIT_TIME_CMD, WaitTimeCommand)
+        self.correction_pub = self.publisher(topics.GRAIN_CORRECTION, GrainCorrection)
         self.subscription(topics.SURFACE_TEMPERATURE, SurfaceTemperature, self.on_contour)
         self.subscription(topics.PRESS_EVENTS, PressEvent, self.on_event)
         self.subscription(topics.FIELDS, MicrostructureField, self.on_fields)
+        self.subscription(topics.PART_MEASUREMENTS, PartMeasurement, self.on_measurement)
+        self._publish_correction()  # transient local: a recorder matched later gets it too
+        if self.keeper.start_problem:
+            self._warn(self.keeper.start_problem, "correction")
         self.create_timer(float(self.param("diagnostics_period_s")), self.on_diagnostics)
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
         self._warm_up()  # after the endpoints exist, so discovery runs meanwhile
         self.get_logger().info(f"MPC ready: {self.decider.mpc.settings.optimizer} on model "
                                f"{self.sensor.model_id}, commands "
                                + (f"signed with key {self.signer.key_id}" if self.signer
-                                  else "unsigned"))
+                                  else "unsigned")
+                               + f"; {self._planning()}; correction {self.keeper.path}")
 
     def _warm_up(self) -> None:
         """Make one throw-away decision, so the first real one does not pay for warming up.
@@ -104,7 +164,17 @@ class MPCNode(DeepForgeNode):
                            grid_pruning=bool(v["grid_pruning"]),
                            fallback_wait_s=float(v["fallback_wait_s"]),
                            upsetting_times_s=(up, up, up),
-                           use_margin=bool(v["use_margin"]))
+                           use_margin=bool(v["use_margin"]), risk=risk_of(v["risk"]))
+
+    def _fixed_margin(self, settings: MPCSettings) -> float:
+        """The margin of ``settings`` without the correction (``risk`` 0)."""
+        return settings.spec.grain_size_limit_um - settings.limit_um
+
+    def _planning(self) -> str:
+        risk = self.keeper.risk
+        how = "fixed margin" if risk is None else f"risk {risk:g}"
+        return (f"plans with a {self.keeper.margin_um():.2f} um margin ({how}; "
+                f"{self.keeper.correction.describe()})")
 
     def check_config(self, values: dict[str, Any]) -> str | None:
         """Refuse parameter values that make no valid controller settings or spec."""
@@ -115,7 +185,14 @@ class MPCNode(DeepForgeNode):
         return None
 
     def _reconfigure(self) -> None:
-        self.decider.mpc.settings = self._settings(self.values())
+        settings = self._settings(self.values())
+        self.decider.mpc.settings = settings
+        if (settings.risk, self._fixed_margin(settings)) != (self.keeper.risk,
+                                                             self.keeper.fixed_margin_um):
+            self.keeper.risk, self.keeper.fixed_margin_um = (settings.risk,
+                                                             self._fixed_margin(settings))
+            self.keeper.detail = f"planning changed: {self._planning()}"
+            self._publish_correction()
 
     def on_event(self, msg: PressEvent) -> None:
         """A press event: send the commands of the decisions it completes."""
@@ -125,6 +202,7 @@ class MPCNode(DeepForgeNode):
             self._warn(f"event ignored: {error}")
             return
         self._send(self.decider.on_event(event))
+        self._report(self.keeper.on_event(event))  # the applied waits of the part
 
     def on_contour(self, msg: SurfaceTemperature) -> None:
         """A contour: send the commands of the decisions it completes."""
@@ -139,6 +217,29 @@ class MPCNode(DeepForgeNode):
             return
         grain = fields.data[layout.GRAIN_SIZE][self.spec.mask]
         self.predicted_final[fields.workpiece_id] = float(grain.max())
+        self._report(self.keeper.on_fields(fields))
+
+    def on_measurement(self, msg: PartMeasurement) -> None:
+        """A measured part: update the correction, save it and publish it (or refuse it)."""
+        try:
+            measurement = convert.measurement_from_msg(msg)
+        except MeasurementError as error:
+            self._report(Outcome(warnings=[f"measurement refused: {error}"]))
+            return
+        self._report(self.keeper.on_measurement(measurement))
+
+    def _report(self, outcome: Outcome) -> None:
+        """Log an outcome of the correction, diagnose its warnings, publish a change."""
+        for line in outcome.info:
+            self.get_logger().info(line)
+        for line in outcome.warnings:
+            self._warn(line, "correction")
+        if outcome.changed:
+            self._publish_correction()
+
+    def _publish_correction(self) -> None:
+        status = self.keeper.status(self.get_clock().now().nanoseconds)
+        self.correction_pub.publish(convert.correction_to_msg(status, self.press_id))
 
     def _send(self, commands: list[Command]) -> None:
         for command in commands:
@@ -158,10 +259,10 @@ class MPCNode(DeepForgeNode):
         for warning in self.decider.drain_warnings():
             self._warn(warning)
 
-    def _warn(self, text: str) -> None:
+    def _warn(self, text: str, what: str = "input") -> None:
         self.counts["events_ignored"] += text.startswith("event ignored")
         self.get_logger().warning(text)
-        self.diagnose(WARN, text, self._values(), "input")
+        self.diagnose(WARN, text, self._values(), what)
 
     def _values(self) -> dict[str, Any]:
         last = self.last
@@ -170,7 +271,7 @@ class MPCNode(DeepForgeNode):
                 "solve_time_ms": f"{last.solve_time_ms:.2f}" if last else "nan",
                 "last_fallback": str(last.fallback) if last else "",
                 "signing_key_id": self.signer.key_id if self.signer else "",
-                **self.counts}
+                **self.counts, **self.keeper.values()}
 
     def on_diagnostics(self) -> None:
         """Publish the node's status (a fallback plan warns) and the event sources' status."""
@@ -181,6 +282,8 @@ class MPCNode(DeepForgeNode):
             self.diagnose(WARN, "solve time not finite", self._values())
         else:
             self.diagnose(OK, "running", self._values())
+        if self.keeper.problem:
+            self.diagnose(WARN, self.keeper.problem, self._values(), "correction")
         source = self.sources.status()
         if source is not None:
             self.diagnose(source[0], source[1], {**self._values(), **self.sources.values()},

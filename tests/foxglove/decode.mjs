@@ -20,8 +20,12 @@ import { MessageReader } from "@foxglove/rosmsg2-serialization";
 // Numeric arrays longer than this are compared by a hash of their values as float64.
 const MAX_LISTED = 64;
 
-// A number as JSON can carry it: non-finite values as the strings "NaN", "Infinity", ...
+// A number as JSON can carry it: non-finite values as the strings "NaN", "Infinity", ...;
+// an integer beyond float64's exact range (an int64 such as a time in ns) as its decimal string.
 function canonicalNumber(value) {
+  if (typeof value === "bigint" && !Number.isSafeInteger(Number(value))) {
+    return value.toString();
+  }
   const number = Number(value);
   return Number.isFinite(number) ? number : String(number);
 }

@@ -33,7 +33,9 @@ def sample_message(type_name: str, index: int) -> Any:
     import numpy as np
     from builtin_interfaces.msg import Time
     from deepforge_msgs.msg import (
+        GrainCorrection,
         MicrostructureField,
+        PartMeasurement,
         PressEvent,
         SurfaceTemperature,
         WaitTimeCommand,
@@ -63,6 +65,18 @@ def sample_message(type_name: str, index: int) -> Any:
                               wait_time_s=10.0 + index, planned_wait_times_s=[10.0 + index, 20.0],
                               predicted_cost=0.5, optimizer="grid", model_id="test-model",
                               fallback=index % 2 == 1, detail="test")
+    elif type_name == "deepforge_msgs/msg/PartMeasurement":
+        msg = PartMeasurement(workpiece_id=workpiece, press_id="press1",
+                              method=f"ASTM E112 linear intercept {index}",
+                              measured_at_ns=1_797_000_000_000_000_000 + index,
+                              rows=[8, 10, 12 + index % 3], cols=[0, 3, 5],
+                              grain_size_um=[30.5 + index, 31.25, 33.0])
+    elif type_name == "deepforge_msgs/msg/GrainCorrection":
+        msg = GrainCorrection(press_id="press1", bias_um=0.25 * index, slope_um=-0.5,
+                              spread_um=1.5 + 0.125 * index, risk=0.1, margin_um=2.0 + index,
+                              measurements=index, last_workpiece_id=workpiece,
+                              last_residual_um=float("nan") if index == 0 else 0.5 * index,
+                              detail=f"correction {index}")
     elif type_name == "sensor_msgs/msg/Image":
         if index % 2 == 0:  # an IR frame, 32FC1 in C
             pixels = (np.arange(IMAGE_WIDTH * IMAGE_HEIGHT, dtype=np.float32) % 1000 + index)
