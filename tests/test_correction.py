@@ -320,8 +320,9 @@ def test_closed_loop_risk_option() -> None:
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
     assert parser.parse_args([]).risk == 0.1
-    assert parser.parse_args(["--risk", "none"]).risk is None
+    assert parser.parse_args(["--risk", "none"]).risk == 0.0
     assert parser.parse_args(["--risk", "0.05"]).risk == 0.05
-    for bad in ("0", "0.7", "nan"):
+    assert parser.parse_args(["--risk", "0"]).risk == 0.0
+    for bad in ("0.7", "nan", "-1", "x"):
         with pytest.raises(SystemExit):
             parser.parse_args(["--risk", bad])

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from deepforge_ros.commands.options import add_lab_arguments, risk_option
 from deepforge_ros.parallel import add_cluster_arguments
 from deepforge_ros.spec import DEFAULT_SPEC_FILE
 
@@ -61,17 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(sim_plant.variation.VARIANTS; 'all' for every one), each judged "
                              "on its own plant, the oracle searching on it; with --scenario: "
                              "the one press the production run forges on")
-    parser.add_argument("--risk", type=_risk, default=0.1, metavar="ALPHA",
+    parser.add_argument("--risk", type=risk_option, default=0.1, metavar="ALPHA",
                         help="the MPC's chance constraint: P(largest grain size in field A > "
-                        "limit) <= ALPHA (default 0.1); 'none': the spec's fixed margin")
+                        "limit) <= ALPHA (default 0.1); 0 or 'none': the spec's fixed margin")
     parser.add_argument("--commission", type=int, default=0, metavar="N",
                         help="commission the MPC on each press first: N parts in steady "
                         "production, each measured (default 0: the correction as it is)")
-    parser.add_argument("--measure-every", type=int, default=0, metavar="N",
-                        help="production run: the lab measures every N-th part (0: none)")
-    parser.add_argument("--lab-delay", type=int, default=0, metavar="PARTS",
-                        help="production run: a measurement reaches the MPC this many parts "
-                        "after its part (default 0)")
+    add_lab_arguments(parser)
     parser.add_argument("--correction", metavar="JSON",
                         help="the MPC's correction state: read at the start (a missing file: "
                         "the prior), written at the end (one press only)")
@@ -97,18 +94,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", help="write the full report as JSON to this file")
     parser.add_argument("--plot", metavar="PNG", help="planned / disturbed / corrected rows")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
-
-
-def _risk(text: str) -> float | None:
-    if text.lower() == "none":
-        return None
-    value = float(text)
-    from deepforge_ros.control.correction import RISK_RANGE
-
-    if not RISK_RANGE[0] <= value <= RISK_RANGE[1]:
-        raise argparse.ArgumentTypeError(f"must lie in [{RISK_RANGE[0]:g}, {RISK_RANGE[1]:g}] "
-                                         "or be 'none'")
-    return value
 
 
 def _positive_int(text: str) -> int:
@@ -162,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
         from sim_plant.process import Plant, PlantSettings
 
         plant = Plant(PlantSettings(refine=args.refine))
-    settings = MPCSettings(spec=spec, optimizer=args.optimizer, risk=args.risk)
+    settings = MPCSettings(spec=spec, optimizer=args.optimizer, risk=args.risk or None)
     if args.press and not args.scenario:
         return _run_presses(args, settings, controllers, predictor)
     press = None

@@ -33,6 +33,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from deepforge_ros.commands.options import add_lab_arguments, risk_option
 from deepforge_ros.graph.topics import IR_IMAGE
 
 CAMERA_TOPIC = IR_IMAGE.name
@@ -86,16 +87,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--press", default="nominal", choices=press_choices(),
                         help="the press simulated: the nominal plant or a press of the variant "
                         "suite (sets plant.press; default nominal)")
-    parser.add_argument("--measure-every", type=int, default=0, metavar="N",
-                        help="the plant's simulated lab measures every N-th part's true grain "
-                        "size in field A (plant.lab_every_n; default 0: no lab)")
-    parser.add_argument("--lab-delay", type=int, default=0, metavar="D",
-                        help="a part's measurement arrives when D more parts are done, or at "
-                        "the end of the run (plant.lab_delay_parts; default 0)")
-    parser.add_argument("--risk", type=float, default=None, metavar="R",
+    add_lab_arguments(parser)  # plant.lab_every_n, plant.lab_delay_parts
+    parser.add_argument("--risk", type=risk_option, default=None, metavar="R",
                         help="the controller's risk of a part above the limit, in [1e-4, 0.5], "
-                        "under the correction learned from measured parts; 0 = the spec's "
-                        "fixed margin (mpc.risk; default the parameter file's)")
+                        "under the correction learned from measured parts; 0 or 'none': the "
+                        "spec's fixed margin (mpc.risk; default the parameter file's)")
     parser.add_argument("--bags", default="bags", help="where the run's bag directory goes")
     parser.add_argument("--param", action="append", default=[], metavar="NODE.NAME=VALUE",
                         help="any node parameter, e.g. plant.ir_noise_k=3.0 (YAML value)")
@@ -180,10 +176,6 @@ def run(args: argparse.Namespace) -> int:
     if args.risk is not None:
         overrides["mpc"]["risk"] = float(args.risk)
     try:
-        if args.measure_every < 0 or args.lab_delay < 0:
-            raise ValueError("--measure-every and --lab-delay must be >= 0")
-        if args.risk is not None and not (args.risk == 0.0 or 1e-4 <= args.risk <= 0.5):
-            raise ValueError(f"--risk {args.risk:g}: must be 0 or in [1e-4, 0.5]")
         for text in args.param:
             node, name, value = parse_param(text)
             if node not in overrides:
