@@ -8,9 +8,12 @@ encodings within a rollout, grain size in field A only at the last stroke; see
 ``deepforge_ros.control.mpc``), one BLAS thread. ``grid`` is the grid's bounded search (branch
 and bound on the wait cost, the default), ``grid_exhaustive`` every candidate; ``hot_*`` the
 same decisions with contours 80 K hotter, where no candidate meets the spec and the bounded
-search must evaluate them all (its worst case). ``grid_torch_reference`` is the exhaustive grid
-on the torch path the sensor had before (every candidate through ``DeepForgeNet`` in full):
-the same decisions, for the speed-up in one run. At each decision point the variants'
+search must evaluate them all (its worst case). ``grid`` plans with the chance constraint
+(risk 0.1, the correction's prior: one margin per candidate's last wait), ``grid_fixed_margin``
+with the spec's fixed 2 um margin, for the constraint's cost in one run.
+``grid_torch_reference`` is the exhaustive grid on the torch path the sensor had before
+(every candidate through ``DeepForgeNet`` in full): the same decisions, for the speed-up in one
+run. At each decision point the variants'
 repetitions are interleaved (round-robin, rotating), so that their ratios hold when the load of
 this shared machine drifts.
 
@@ -85,6 +88,7 @@ def main() -> None:
     args = parser.parse_args()
     sensor = SoftSensor.load(args.checkpoint)  # one intra-op thread (the default)
     grid = WaitTimeMPC(sensor, MPCSettings(optimizer="grid"))
+    fixed = WaitTimeMPC(sensor, MPCSettings(optimizer="grid", risk=None))
     exhaustive = WaitTimeMPC(sensor, MPCSettings(optimizer="grid", grid_pruning=False))
     annealing = WaitTimeMPC(sensor, MPCSettings(optimizer="dual_annealing"))
     reference = WaitTimeMPC(TorchReference(sensor),
@@ -93,6 +97,7 @@ def main() -> None:
     record: dict[str, Any] = {"machine": describe(checkpoint=args.checkpoint),
                               "model_id": sensor.model_id,
                               "case": PAPER_CASE.name, "targets_ms": TARGETS_MS,
+                              "risk": grid.settings.risk,
                               "target_speedup": TARGET_SPEEDUP,
                               "hot_case": f"the same contours {HOT_OFFSET_K:+.0f} K: no candidate "
                                           "meets the spec, the bounded search's worst case",
@@ -102,6 +107,7 @@ def main() -> None:
                       list(history.waits_done_s), history.transport_time_s)
         timed = time_decisions({
             "grid": (grid, history, args.repeats),
+            "grid_fixed_margin": (fixed, history, args.repeats),
             "grid_exhaustive": (exhaustive, history, args.repeats),
             "dual_annealing": (annealing, history, args.annealing_repeats),
             "grid_torch_reference": (reference, history, max(3, args.repeats // 2)),
@@ -114,6 +120,7 @@ def main() -> None:
         record["decisions"][k] = {
             **timed,
             "speedup_bounded_vs_exhaustive": e["median_ms"] / g["median_ms"],
+            "risk_vs_fixed_margin_time": g["median_ms"] / timed["grid_fixed_margin"]["median_ms"],
             "speedup_grid_vs_annealing": speedup,
             "speedup_bounded_grid_vs_annealing": a["median_ms"] / g["median_ms"],
             "speedup_grid_vs_torch_reference": ref["median_ms"] / e["median_ms"],

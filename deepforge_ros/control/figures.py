@@ -111,9 +111,10 @@ def plot_production(path: Path | str | None, report: dict[str, Any], spec: PartS
         measured = [r for r in rows if r["measured"]]
         top.plot([r["part"] for r in measured], [r["max_grain_a_um"] for r in measured], "o",
                  ms=9, mfc="none", color="tab:red", label="measured by the lab")
-        for r in rows:
-            if r["updates"]:
-                top.axvline(r["part"] + 0.5, color="tab:red", lw=0.6, ls=":")
+        arrivals = [r["part"] + 0.5 for r in rows if r["updates"]]
+        for k, x in enumerate(arrivals):
+            top.axvline(x, color="tab:red", lw=0.6, ls=":",
+                        label="a measurement reaches the MPC" if k == 0 else None)
         corr = [r["correction"] or {} for r in rows]
         bottom.plot(parts, [c.get("bias_um", float("nan")) for c in corr], "s-", ms=3,
                     color="tab:purple", label="mpc: learned bias at the nominal last wait (um)")
@@ -121,12 +122,15 @@ def plot_production(path: Path | str | None, report: dict[str, Any], spec: PartS
                     color="tab:orange", label="mpc: margin at the nominal last wait (um)")
     top.axhline(limit, color="k", lw=1.2, label=f"limit {limit:g} um")
     top.set_ylabel("largest grain size in field A (um)")
-    top.legend(fontsize=7.5, ncols=2, loc="upper right")
+    # above the panel, so that no part's point hides behind it
+    top.legend(fontsize=7.5, ncols=3, loc="lower center", bbox_to_anchor=(0.5, 1.0))
     top.grid(alpha=0.3)
     bottom.set_xlabel("part (in production order)")
     bottom.set_ylabel("correction in force (um)")
     waits_ax.set_ylabel("total wait of the part (s)")
-    waits_ax.set_ylim(bottom=0.0)
+    # head room for the legend: the curves keep to the lower two thirds
+    waits_ax.set_ylim(0.0, 1.5 * waits_ax.get_ylim()[1])
+    bottom.set_ylim(min(0.0, bottom.get_ylim()[0]), 1.5 * max(bottom.get_ylim()[1], 0.5))
     handles = bottom.get_legend_handles_labels()
     more = waits_ax.get_legend_handles_labels()
     bottom.legend(handles[0] + more[0], handles[1] + more[1], fontsize=7.5, ncols=2,
