@@ -117,11 +117,22 @@ PRODUCTION_RUNS = {
     "production-50": ProductionRun("production-50", 50, oven_spread_c=20.0,
                                    transport_spread_s=5.0),
 }
-# The parts a press is commissioned with before the variant suite judges it (measured, each):
-# production parts of another seed than production-50's, in steady production (their dies).
-COMMISSIONING = ProductionRun("commissioning", 5, part=replace(NOMINAL_CASE, seed=7000),
-                              oven_spread_c=20.0, transport_spread_s=5.0)
 
 
-__all__ = ["COMMISSIONING", "NOMINAL_CASE", "PAPER_CASE", "PRODUCTION_RUNS", "SUITES",
-           "ProductionRun", "Scenario", "disturbed_suite"]
+def commissioning_parts(n: int = 5, seed: int = 7000) -> list[Scenario]:
+    """The ``n`` parts a press is commissioned with (each measured) before it is trusted.
+
+    A design over the disturbances the press will meet, drawn like ``disturbed_suite``'s
+    (oven 1160-1220 C, transport 0-30 s, a forced first wait of 5-40 s, IR noise 0-5 K) with
+    a seed of its own: the soft sensor's error on a press depends on how long the part lay on
+    the die, so parts of steady production alone (first waits of 5 s) teach a bias that does
+    not hold after a press stop (docs/control.md, section 4).
+    """
+    if n < 1:
+        raise ValueError(f"commissioning needs at least one part, got {n}")
+    return [replace(part, name=f"commissioning-{seed}-{i:03d}")
+            for i, part in enumerate(disturbed_suite(n, seed=seed))]
+
+
+__all__ = ["NOMINAL_CASE", "PAPER_CASE", "PRODUCTION_RUNS", "SUITES",
+           "ProductionRun", "Scenario", "commissioning_parts", "disturbed_suite"]

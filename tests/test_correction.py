@@ -300,16 +300,20 @@ def _residual_of(result: object, measurement: Measurement) -> tuple[float, float
 
 
 def test_commissioning_measures_every_part() -> None:
-    from deepforge_ros.control.closed_loop import COMMISSIONING, ClosedLoop, commission
+    from deepforge_ros.control.closed_loop import ClosedLoop, commission, commissioning_parts
     from deepforge_ros.model.inference import SoftSensor
     from sim_plant.variation import VARIANTS
 
     loop = ClosedLoop(SoftSensor.load(None), MPCSettings(), press=VARIANTS["grain-growth-2x"],
                       correction=GrainCorrection("grain-growth-2x"))
-    rows = commission(loop, COMMISSIONING.scenarios(2))
+    rows = commission(loop, commissioning_parts(2))
     assert [r["update"]["measurements"] for r in rows] == [1, 2]
     assert loop.correction is not None and loop.correction.measurements == 2
-    assert {r["part"] for r in rows} == {"commissioning part 1", "commissioning part 2"}
+    assert [r["part"] for r in rows] == ["commissioning-7000-000", "commissioning-7000-001"]
+    # a design over the disturbances: every part has a forced first wait in 5-40 s
+    assert all(5.0 <= r["waits_s"][0] <= 40.0 for r in rows)
+    parts = commissioning_parts(5)
+    assert len({p.forced_first_wait_s for p in parts}) == 5
 
 
 def test_closed_loop_risk_option() -> None:

@@ -7,7 +7,7 @@ on the plant.
 The MPC plans at a risk (``--risk``, default the settings' 0.1; ``none``: the spec's fixed
 margin) with a run-to-run correction learned from measured parts: ``--correction FILE`` reads
 and writes it (it persists across runs, as the MPC node's does), ``--commission N`` first
-forges N parts in steady production and measures each, and in a production run
+forges N parts over the suites' disturbances and measures each, and in a production run
 ``--measure-every N`` has the lab measure every N-th part, ``--lab-delay D`` parts later.
 """
 
@@ -66,8 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the MPC's chance constraint: P(largest grain size in field A > "
                         "limit) <= ALPHA (default 0.1); 0 or 'none': the spec's fixed margin")
     parser.add_argument("--commission", type=int, default=0, metavar="N",
-                        help="commission the MPC on each press first: N parts in steady "
-                        "production, each measured (default 0: the correction as it is)")
+                        help="commission the MPC on each press first: N parts over the suite's "
+                        "disturbances (forced first waits of 5-40 s), each measured (default "
+                        "0: the correction as it is)")
     add_lab_arguments(parser)
     parser.add_argument("--correction", metavar="JSON",
                         help="the MPC's correction state: read at the start (a missing file: "
@@ -194,9 +195,9 @@ def _open_correction(args: argparse.Namespace, press: Any) -> Any:
 
 def _commission(args: argparse.Namespace, loop: Any) -> None:
     """Commission the loop's MPC on ``--commission`` measured parts; progress on stderr."""
-    from deepforge_ros.control.closed_loop import COMMISSIONING, commission
+    from deepforge_ros.control.closed_loop import commission, commissioning_parts
 
-    for row in commission(loop, COMMISSIONING.scenarios(args.commission)):
+    for row in commission(loop, commissioning_parts(args.commission)):
         update = row["update"]
         text = (f"residual {update['residual_um']:+.1f} um -> bias {update['bias_um']:+.2f} "
                 f"um" if isinstance(update, dict) else update)

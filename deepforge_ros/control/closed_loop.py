@@ -57,13 +57,13 @@ from deepforge_ros.control.mpc import History, MPCSettings, Plan, Predictor, Wai
 from deepforge_ros.ir import ContourExtractionError, ContourExtractionSettings, extract_contour
 from deepforge_ros.spec import PartSpec
 from sim_plant.scenarios import (  # noqa: F401  (the suites' names, re-exported)
-    COMMISSIONING,
     NOMINAL_CASE,
     PAPER_CASE,
     PRODUCTION_RUNS,
     SUITES,
     ProductionRun,
     Scenario,
+    commissioning_parts,
     disturbed_suite,
 )
 from sim_plant.variation import PlantVariation
@@ -591,7 +591,7 @@ def run_press_suite(predictor: Predictor | None, mpc_settings: MPCSettings,
     training ranges (``press_totals``). ``on_press`` gets each press's report when done.
 
     With ``commission_parts`` the MPC is first commissioned on each press (``commission``:
-    that many parts of ``COMMISSIONING``, each measured), from the prior, and the suite runs
+    ``commissioning_parts`` of that number, each measured), from the prior, and the suite runs
     with the correction it learned (fixed during the suite); else every press runs with the
     prior.
     """
@@ -604,7 +604,7 @@ def run_press_suite(predictor: Predictor | None, mpc_settings: MPCSettings,
     for name, press in presses.items():
         loop = ClosedLoop(predictor, mpc_settings, press=press,
                           correction=GrainCorrection(name) if predictor is not None else None)
-        commissioning = (commission(loop, COMMISSIONING.scenarios(commission_parts))
+        commissioning = (commission(loop, commissioning_parts(commission_parts))
                          if commission_parts and predictor is not None else [])
         block = run_suite(loop, scenarios, controllers, client=client, progress=progress)
         block.pop("_results", None)
@@ -690,7 +690,7 @@ def correction_view(correction: GrainCorrection | None,
 
 
 def commission(loop: ClosedLoop, parts: list[Scenario]) -> list[dict[str, Any]]:
-    """Commission the MPC on a press: forge parts in steady production, measure every one.
+    """Commission the MPC on a press: forge ``parts`` (``commissioning_parts``), measure each.
 
     Each part runs under the MPC with the correction learned so far, then its prediction and
     the lab's measurement update ``loop.correction``, as a press's first parts are sampled.
