@@ -48,7 +48,9 @@ HOT_OFFSET_K = 80.0  # contours this much hotter: no plan meets the spec (nothin
 
 
 def same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    return bool(a["waits_s"] == b["waits_s"] and a["cost"] == b["cost"])
+    """The same waits at the same cost (to 1e-6: the violation penalty of an unsafe plan
+    carries the float32 prediction, which differs in its last digits between batch sizes)."""
+    return bool(a["waits_s"] == b["waits_s"] and abs(a["cost"] - b["cost"]) <= 1e-6)
 
 
 def time_decisions(runs: dict[str, tuple[WaitTimeMPC, History, int]]) -> dict[str, Any]:

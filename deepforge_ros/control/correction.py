@@ -272,6 +272,41 @@ class Update:
     method: str = ""
 
 
+@dataclass(frozen=True)
+class MarginLaw:
+    """The correction's predictive law at one risk, frozen for one decision.
+
+    The margins of many candidate plans in plain numpy: the Student-t quantile and the
+    posterior's covariance are computed once (``GrainCorrection.margin_law``), not per batch
+    of candidates (scipy's quantile alone costs about as much as a decision's last stroke).
+    """
+
+    risk: float
+    coef_um: tuple[float, float]
+    cov: tuple[tuple[float, float], tuple[float, float]]  # V
+    scale2_um2: float
+    quantile: float  # t_nu(1 - risk)
+
+    def scales_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The predictive scales s sqrt(1 + x'Vx) at last waits (any shape)."""
+        x = features(last_wait_s)
+        quad = np.einsum("...i,ij,...j->...", x, np.asarray(self.cov), x)
+        return np.asarray(np.sqrt(self.scale2_um2 * (1.0 + quad)))
+
+    def bias_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The expected residual x'm at last waits (any shape)."""
+        return np.asarray(features(last_wait_s) @ np.asarray(self.coef_um))
+
+    def margins_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The (1 - risk) quantile of the residual at last waits: the chance constraint's."""
+        return self.bias_um(last_wait_s) + self.quantile * self.scales_um(last_wait_s)
+
+    def fallback_margins_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The bias at each last wait plus the quantile of the scale at ``W_REF_S``."""
+        return (self.bias_um(last_wait_s)
+                + self.quantile * float(self.scales_um(W_REF_S)))
+
+
 @dataclass
 class GrainCorrection:
     """The correction of one press: its posterior, the predictions awaiting measurement.
@@ -321,6 +356,17 @@ class GrainCorrection:
         """b1: the bias's change per ``W_SCALE_S`` of last wait (um)."""
         return float(self.coef_um[1])
 
+    def margin_law(self, risk: float) -> MarginLaw:
+        """The predictive law at ``risk`` in [1e-4, 0.5], frozen (``MarginLaw``)."""
+        low, high = RISK_RANGE
+        if not (math.isfinite(risk) and low <= risk <= high):
+            raise ValueError(f"risk {risk} must lie in [{low:g}, {high:g}]")
+        cov = np.linalg.inv(np.asarray(self.precision, dtype=np.float64))
+        return MarginLaw(risk, (float(self.coef_um[0]), float(self.coef_um[1])),
+                         ((float(cov[0, 0]), float(cov[0, 1])),
+                          (float(cov[1, 0]), float(cov[1, 1]))),
+                         float(self.scale2_um2), float(student_t.ppf(1.0 - risk, self.nu)))
+
     def _scales(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """The predictive scales s sqrt(1 + x'Vx) of features x (..., 2)."""
         cov = np.linalg.inv(np.asarray(self.precision))
@@ -338,12 +384,7 @@ class GrainCorrection:
         The (1 - risk) quantile of the predictive Student-t law of the residual of a part with
         each last wait (any shape; the result has its shape).
         """
-        low, high = RISK_RANGE
-        if not (math.isfinite(risk) and low <= risk <= high):
-            raise ValueError(f"risk {risk} must lie in [{low:g}, {high:g}]")
-        x = features(last_wait_s)
-        return np.asarray(x @ np.asarray(self.coef_um)
-                          + student_t.ppf(1.0 - risk, self.nu) * self._scales(x))
+        return self.margin_law(risk).margins_um(last_wait_s)
 
     def exceedance_probability(self, predicted_max_um: npt.ArrayLike, last_wait_s: npt.ArrayLike,
                                limit_um: float) -> npt.NDArray[np.float64]:
@@ -362,9 +403,7 @@ class GrainCorrection:
         What the MPC ranks plans by when none meets the chance constraint: the learned bias
         counts, the doubt that grows away from the waits measured does not.
         """
-        x = features(last_wait_s)
-        return np.asarray(x @ np.asarray(self.coef_um)
-                          + student_t.ppf(1.0 - risk, self.nu) * self.spread_um)
+        return self.margin_law(risk).fallback_margins_um(last_wait_s)
 
     def margin_um(self, risk: float, last_wait_s: float = W_REF_S) -> float:
         """``margins_um`` of one last wait (default: the reference wait)."""

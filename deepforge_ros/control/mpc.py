@@ -59,7 +59,13 @@ import numpy.typing as npt
 from scipy.optimize import dual_annealing
 
 from deepforge_ros import layout
-from deepforge_ros.control.correction import ALARM_RISK_FACTOR, RISK_RANGE, GrainCorrection
+from deepforge_ros.control.correction import (
+    ALARM_RISK_FACTOR,
+    RISK_RANGE,
+    W_REF_S,
+    GrainCorrection,
+    MarginLaw,
+)
 from deepforge_ros.ir import observable_contours_of_states
 from deepforge_ros.model.inference import decision_contours, decision_rows
 from deepforge_ros.spec import PartSpec, load_spec
@@ -326,6 +332,7 @@ class WaitTimeMPC:
         self.contour_from_state = contour_from_state
         self.correction = correction if correction is not None else GrainCorrection()
         self._risk: float | None = None  # the risk of the decision being made
+        self._law: MarginLaw | None = None  # its margins (None: the fixed margin)
         self._model: FactorizedPredictor = (predictor if isinstance(predictor, FactorizedPredictor)
                                             else PredictOnly(predictor))
         self._derived_from: MPCSettings | None = None
@@ -407,10 +414,11 @@ class WaitTimeMPC:
         """
         s = self.settings
         if s.risk is None:
-            self._risk = None
+            self._risk, self._law = None, None
             return ""
         alarm = self.mismatch(history)
         self._risk = max(s.risk * s.alarm_risk_factor, RISK_RANGE[0]) if alarm else s.risk
+        self._law = self.correction.margin_law(self._risk)
         return alarm
 
     def _limits(self, waits: FloatArray) -> FloatArray:
@@ -419,11 +427,10 @@ class WaitTimeMPC:
         With a risk: limit - margin(risk, the candidate's last wait wt_3) of the correction's
         predictive law (``GrainCorrection.margins_um``); else the fixed ``limit_um``.
         """
-        if self._risk is None:
+        if self._law is None:
             return np.full(len(waits), self.settings.limit_um)
         last = np.asarray(waits, dtype=np.float64)[:, -1]
-        return (self.settings.spec.grain_size_limit_um
-                - self.correction.margins_um(self._risk, last))
+        return self.settings.spec.grain_size_limit_um - self._law.margins_um(last)
 
     def _penalty(self, grain_a: npt.NDArray[np.floating], waits: FloatArray) -> FloatArray:
         """(M,) the violation term of J of M candidates (their grain in A (M, nA), waits).
@@ -438,15 +445,15 @@ class WaitTimeMPC:
         spreads, so that of two plans with as many nodes over the one less far over wins.
         """
         grain = np.asarray(grain_a, dtype=np.float64)
-        if self._risk is None:
+        if self._law is None:
             return np.count_nonzero(grain > self.settings.limit_um, axis=1).astype(np.float64)
         last = np.asarray(waits, dtype=np.float64)[:, -1]
         largest = grain.max(axis=1)
         safe = largest <= self._limits(waits)
-        reference = (self.settings.spec.grain_size_limit_um
-                     - self.correction.fallback_margins_um(self._risk, last))
+        reference = self.settings.spec.grain_size_limit_um - self._law.fallback_margins_um(last)
         over = np.count_nonzero(grain > reference[:, None], axis=1)
-        excess = np.maximum(largest - reference, 0.0) / (10.0 * self.correction.spread_um)
+        spread = float(self._law.scales_um(W_REF_S))
+        excess = np.maximum(largest - reference, 0.0) / (10.0 * spread)
         return np.where(safe, 0.0, np.maximum(over, 1) + excess)
 
     def _reason(self, plan: Plan) -> str:
