@@ -249,6 +249,21 @@ def test_the_mismatch_alarm_widens_the_margin(paper_histories: list[History]) ->
     assert alarmed.alarm.startswith("mismatch alarm on s1") and "mismatch alarm" in alarmed.status
     assert alarmed.risk == pytest.approx(0.01)
     assert alarmed.limit_um < calm.limit_um - 1.0
+    # decision 3 checks s1 and s2 in one batch: an s2 off the prediction made from s0, s1 is
+    # found as s2's (the batch's second sample), with the one-at-a-time check's statistic
+    h3 = paper_histories[2]
+    off2 = History([h3.contours_c[0], h3.contours_c[1], np.asarray(h3.contours_c[2]) - 150.0],
+                   h3.waits_done_s, h3.transport_time_s)
+    assert mpc.mismatch(h3) == ""
+    found = mpc.mismatch(off2)
+    assert found.startswith("mismatch alarm on s2")
+    sensor = mpc.predictor
+    from deepforge_ros.model.inference import decision_inputs
+
+    rows = mpc._rows(off2, np.zeros((1, 1)))[0]
+    c, r = decision_inputs(2, [np.asarray(x) for x in off2.contours_c[:2]], rows)
+    alone = sensor.consistency(np.asarray(off2.contours_c[2]), sensor.estimate(c[None], r[None]))
+    assert f"({alone:.2f} >" in found
 
 
 # ---------------------------------------------------------------------------- in the loop

@@ -481,12 +481,17 @@ class WaitTimeMPC:
 
         contours = history.contours_c
         rows = self._rows(history, np.zeros((1, N - history.k + 1)))[0]
-        for j in range(1, history.k):
-            if contours[j] is None or any(c is None for c in contours[:j]):
-                continue
-            c, r = decision_inputs(j, [np.asarray(x) for x in contours[:j]], rows)
-            estimate = predictor.estimate(c[None], r[None])
-            statistic = float(predictor.consistency(np.asarray(contours[j]), estimate))
+        checked = [j for j in range(1, history.k)
+                   if contours[j] is not None and all(c is not None for c in contours[:j])]
+        if not checked:
+            return ""
+        inputs = [decision_inputs(j, [np.asarray(x) for x in contours[:j]], rows)
+                  for j in checked]
+        # every check in one batch: one pass of the network per decision
+        estimate = predictor.estimate(np.stack([c for c, _ in inputs]),
+                                      np.stack([r for _, r in inputs]))
+        for sample, j in enumerate(checked):
+            statistic = float(predictor.consistency(np.asarray(contours[j]), estimate, sample))
             threshold = float(predictor.alarm_threshold(j))
             if statistic > threshold:
                 return f"mismatch alarm on s{j} ({statistic:.2f} > {threshold:.2f})"
