@@ -266,6 +266,23 @@ def test_the_mismatch_alarm_widens_the_margin(paper_histories: list[History]) ->
     assert f"({alone:.2f} >" in found
 
 
+def test_the_status_says_when_no_plan_meets_the_constraint(
+        paper_histories: list[History]) -> None:
+    """Contours 80 K hotter leave no safe plan: the status says so, with how far off the plan
+    is, instead of claiming the risk; the paper case's first decision is safe and says so."""
+    from deepforge_ros.model.inference import SoftSensor
+
+    mpc = WaitTimeMPC(SoftSensor.load(), MPCSettings(risk=0.1))
+    h = paper_histories[0]
+    safe = mpc.plan(h)
+    assert safe.violations == 0 and "P(A > 35 um) <= 0.1: held to" in safe.status
+    hot = History([np.asarray(h.contours_c[0]) + 80.0], h.waits_done_s, h.transport_time_s)
+    plan = mpc.plan(hot)
+    assert plan.violations > 0 and plan.max_grain_size_um > plan.limit_um
+    assert "no plan meets P(A > 35 um) <= 0.1: the least over" in plan.status
+    assert "held to" not in plan.status
+
+
 # ---------------------------------------------------------------------------- in the loop
 def test_a_production_run_learns_from_its_lab_in_order() -> None:
     """Five parts, every second measured, one part late: the measurements of parts 2 and 4

@@ -461,8 +461,14 @@ class WaitTimeMPC:
         if plan.risk is None:
             return ""
         limit = self.settings.spec.grain_size_limit_um
-        why = (f"P(A > {limit:g} um) <= {plan.risk:g}: held to {plan.limit_um:.1f} um "
-               f"(margin {limit - plan.limit_um:.1f} um; {self.correction.describe()})")
+        margin = f"margin {limit - plan.limit_um:.1f} um; {self.correction.describe()}"
+        if plan.violations > 0:  # no candidate met the constraint: say so, and how far off
+            why = (f"no plan meets P(A > {limit:g} um) <= {plan.risk:g}: the least over, "
+                   f"{plan.max_grain_size_um:.1f} um predicted against {plan.limit_um:.1f} um "
+                   f"({plan.violations:g} node(s) of A over; {margin})")
+        else:
+            why = (f"P(A > {limit:g} um) <= {plan.risk:g}: held to {plan.limit_um:.1f} um "
+                   f"({margin})")
         if plan.alarm:
             why = f"{plan.alarm}: risk {self.settings.risk:g} -> {plan.risk:g}; {why}"
         return why

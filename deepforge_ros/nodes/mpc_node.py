@@ -146,7 +146,8 @@ class MPCNode(DeepForgeNode):
     def _warm_up(self) -> None:
         """Make one throw-away decision, so the first real one does not pay for warming up.
 
-        Torch's lazy initialization costs hundreds of ms.
+        Torch's lazy initialization costs hundreds of ms. A second decision warms the path of
+        the mismatch check (the soft sensor's ``estimate``), which the first has none of.
         """
         import numpy as np
 
@@ -154,6 +155,7 @@ class MPCNode(DeepForgeNode):
 
         contour = np.full(layout.N_CONTOUR, 1100.0, dtype=np.float32)
         self.decider.mpc.plan(History([contour], [], 10.0))
+        self.decider.mpc.plan(History([contour, contour - 50.0], [10.0], 10.0))
 
     def _settings(self, v: dict[str, Any]) -> MPCSettings:
         up = float(v["upsetting_time_s"])
