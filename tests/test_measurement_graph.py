@@ -373,9 +373,15 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
     as recorded, at the recorded risk)."""
     import json
 
+    # Its own ROS_HOME: other tests' nodes keep their corrections in the session's (by design),
+    # so only a fresh one shows that this run kept its state out of ROS_HOME.
+    ros_home = tmp_path / "ros_home"
+    ros_home.mkdir()
+    env = {**os.environ, "ROS_HOME": str(ros_home)}
+
     def deepforge(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([str(DEEPFORGE), *args], capture_output=True, text=True,
-                              timeout=240, env=dict(os.environ), check=False)
+                              timeout=240, env=env, check=False)
 
     bad = deepforge("run", "--risk", "0.7", "--bags", str(tmp_path))
     assert bad.returncode == 2 and "--risk" in bad.stderr and "0.7" in bad.stderr
@@ -400,7 +406,7 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
             cycle["true_max_grain_a_um"] - cycle["predicted_max_grain_a_um"], abs=1e-3)
     state = GrainCorrection.load(bag / "grain_correction.json", "press1")
     assert state.measurements == 2
-    assert not (Path(os.environ["ROS_HOME"]) / "deepforge").exists()  # nothing leaked there
+    assert not (ros_home / "deepforge").exists()  # nothing leaked there
     rerun = deepforge("replay", str(bag), "--rerun", "--json")
     assert rerun.returncode == 0, rerun.stdout[-2000:] + rerun.stderr[-2000:]
     assert json.loads(rerun.stdout)["identical"]
