@@ -32,9 +32,11 @@ NEAR_LIMIT_UM = (24.0, 40.0)
 OUTPUT = Path(__file__).resolve().parents[1] / "docs" / "results" / "decision_errors.json"
 
 
-def errors(sensor: SoftSensor, path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 3) true - predicted at decisions 1..3, and (n,) the prediction at decision 1."""
-    data = load(path).arrays()
+def errors(sensor: SoftSensor, path: Path) -> tuple[np.ndarray, np.ndarray, str]:
+    """(n, 3) true - predicted at decisions 1..3, (n,) the prediction at decision 1, and the
+    dataset file's sha256."""
+    dataset = load(path)
+    data = dataset.arrays()
     mask = load_spec().mask
     base = MPCSettings(risk=None)
     mpc = WaitTimeMPC(sensor, base)
@@ -53,17 +55,18 @@ def errors(sensor: SoftSensor, path: Path) -> tuple[np.ndarray, np.ndarray]:
             out[i, k - 1] = true - predicted
             if k == 1:
                 first[i] = predicted
-    return out, first
+    return out, first, dataset.sha256
 
 
-def summary(err: np.ndarray, first: np.ndarray) -> dict[str, Any]:
+def summary(err: np.ndarray, first: np.ndarray, sha256: str) -> dict[str, Any]:
     """Mean, spread and quantiles per decision; the same near the limit at decision 1."""
     near = (first > NEAR_LIMIT_UM[0]) & (first < NEAR_LIMIT_UM[1])
     per_k = [{"k": k + 1, "mean_um": float(err[:, k].mean()), "sd_um": float(err[:, k].std()),
               "q90_um": float(np.quantile(err[:, k], 0.9)),
               "q95_um": float(np.quantile(err[:, k], 0.95)),
               "q99_um": float(np.quantile(err[:, k], 0.99))} for k in range(err.shape[1])]
-    return {"cycles": len(err), "per_decision": per_k, "near_limit_cycles": int(near.sum()),
+    return {"sha256": sha256, "cycles": len(err), "per_decision": per_k,
+            "near_limit_cycles": int(near.sum()),
             "near_limit_mean_um": float(err[near, 0].mean()) if near.any() else None,
             "near_limit_sd_um": float(err[near, 0].std()) if near.sum() > 1 else None}
 
@@ -75,7 +78,15 @@ def main() -> None:
     parser.add_argument("--output", type=Path, default=OUTPUT)
     args = parser.parse_args()
     sensor = SoftSensor.load()
-    report: dict[str, Any] = {"provenance": provenance(model_id=sensor.model_id),
+    training = sensor.checkpoint.dataset.get("sha256")
+    command = "python scripts/decision_errors.py " + " ".join(str(p) for p in args.datasets)
+    report: dict[str, Any] = {"provenance": provenance(model_id=sensor.model_id,
+                                                       dataset_sha256=training,
+                                                       command=command),
+                              "what": "true minus predicted largest grain size in field A at "
+                                      "each decision of each cycle (the MPC's rollout with the "
+                                      "cycle's own waits); dataset_sha256 in the provenance is "
+                                      "the model's training set, each dataset's own is with it",
                               "near_limit_um": NEAR_LIMIT_UM, "datasets": {}}
     for path in args.datasets:
         report["datasets"][path.stem] = summary(*errors(sensor, path))

@@ -33,7 +33,9 @@ Lab: with ``lab_every_n`` = N > 0 a simulated metallography lab measures every N
 part on the plant's true final grain-size field, at every node of field A, and publishes it on
 ``quality/part_measurements`` when ``lab_delay_parts`` more parts have finished (the lab takes
 hours), or at the end of the run (``deepforge_ros.graph.learning.SimulatedLab``); every
-pending measurement is published and acknowledged before the node exits.
+pending measurement is published and acknowledged before the node exits. With
+``lab_signing_key`` the lab signs its measurements (``graph.auth.MeasurementSigner``), as a
+real lab client signs with ``deepforge measure --key``.
 
 The cycle's state machine, its sim clock and its worker loop are plain Python
 (``deepforge_ros.graph.press_cycle.PressCycle``, unit-tested in one process); this node adapts
@@ -143,6 +145,8 @@ PARAMS = (
           "i + this has finished, or at the end of the run", 0, 1_000_000, read_only=True),
     Param("lab_method", f"simulated lab: the method its measurements name (default "
           f"{DEFAULT_LAB_METHOD!r})", read_only=True),
+    Param("lab_signing_key", "simulated lab: Ed25519 private key file (mode 0600) its "
+          "measurements are signed with; empty = unsigned", read_only=True),
 )
 
 
@@ -200,10 +204,12 @@ class PlantNode(DeepForgeNode):
         self.press = press
         from deepforge_ros.spec import load_spec
 
+        lab_key = str(self.param("lab_signing_key"))
+        lab_signer = auth.MeasurementSigner.from_file(lab_key) if lab_key else None
         self.lab = SimulatedLab(int(self.param("lab_every_n")),
                                 int(self.param("lab_delay_parts")),
                                 str(self.param("lab_method")) or DEFAULT_LAB_METHOD,
-                                load_spec(), press)
+                                load_spec(), press, lab_signer)
         # Workpiece ids stay unique across restarts of the press: a controller that kept the
         # history of "press1-000001" must not take a new billet for that finished one.
         self.session = time.strftime("%Y%m%dT%H%M%S", time.gmtime())

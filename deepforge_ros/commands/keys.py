@@ -1,4 +1,4 @@
-"""`deepforge keys`: the Ed25519 key pair a controller signs its wait-time commands with.
+"""`deepforge keys`: Ed25519 key pairs, a controller's (commands) or a lab's (measurements).
 
 See ``deepforge_ros.graph.auth`` and SECURITY.md.
 
@@ -8,6 +8,8 @@ See ``deepforge_ros.graph.auth`` and SECURITY.md.
 Give the private key file to the controller (``mpc_node -p signing_key:=DIR/controller.key``)
 and only the public one to the press (``plant_node -p command_public_keys:=DIR/controller.pub``)
 and to whoever checks a recorded run (``deepforge replay BAG --rerun --public-key ...``).
+A lab's pair (``--name lab``): the private key to ``deepforge measure --key``, the public one to
+the controller (``mpc_node -p measurement_public_keys:=DIR/lab.pub``).
 """
 
 from __future__ import annotations

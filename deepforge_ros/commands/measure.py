@@ -25,6 +25,11 @@ controller (a subscriber node named ``mpc`` in the namespace; ``--controller ''`
 subscriber) is matched, publishes the measurements, waits until every matched subscriber has
 acknowledged them, prints one line per measurement and exits 0; exit status 1 when no
 controller was matched or the delivery was not acknowledged within ``--timeout``.
+
+``--key LAB.key`` signs every measurement with the lab's Ed25519 private key (``deepforge keys
+generate DIR --name lab``); a controller started with ``measurement_public_keys`` (the lab's
+``.pub``) applies only measurements that verify with it. A key file that cannot be used is
+exit status 2, and nothing is published.
 """
 
 from __future__ import annotations
@@ -54,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controller", default=topics.MPC_NODE, metavar="NODE",
                         help="wait for a subscriber node of this name in the namespace "
                         f"(default {topics.MPC_NODE}; '' = any subscriber)")
+    parser.add_argument("--key", default="", metavar="LAB.key",
+                        help="sign the measurements with this Ed25519 private key file (mode "
+                        "0600); default: unsigned")
 
 
 def _controller_matched(node: Any, topic: str, controller: str, namespace: str) -> bool:
@@ -68,8 +76,9 @@ def _controller_matched(node: Any, topic: str, controller: str, namespace: str) 
 def _describe(measurement: Any) -> str:
     values = measurement.grain_size_um
     method = f", {measurement.method}" if measurement.method else ""
+    signed = f", signed by key {measurement.key_id}" if measurement.key_id else ", unsigned"
     return (f"{measurement.workpiece_id}: {len(values)} position(s), {min(values):.2f}-"
-            f"{max(values):.2f} um{method}")
+            f"{max(values):.2f} um{method}{signed}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,12 +88,16 @@ def run(args: argparse.Namespace) -> int:
     acknowledged in time, 2 for a bad file or bad options.
     """
     from deepforge_ros.control.correction import MeasurementError, read_measurements_csv
+    from deepforge_ros.graph.auth import KeyFileError, MeasurementSigner
 
     try:
         if not args.timeout > 0:
             raise MeasurementError(f"--timeout must be > 0, got {args.timeout:g}")
         measurements = read_measurements_csv(args.csv)
-    except MeasurementError as error:
+        if args.key:
+            signer = MeasurementSigner.from_file(args.key)
+            measurements = [signer.sign(m) for m in measurements]
+    except (MeasurementError, KeyFileError) as error:
         print(f"deepforge measure: {error}", file=sys.stderr)
         return 2
     import rclpy

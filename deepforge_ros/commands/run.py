@@ -17,7 +17,9 @@ stays in the bag directory as ``controller.pub`` for the report and ``replay --r
 Learning from measured parts: ``--press NAME`` simulates a press of the variant suite instead
 of the nominal plant, ``--measure-every N`` lets the plant's simulated lab measure every N-th
 part (published ``--lab-delay D`` parts later) and ``--risk R`` is the controller's chance
-constraint. The controller's correction state is the run's own (``grain_correction.json`` in
+constraint. The lab signs its measurements with a key pair of the run's own (deleted after
+the run, like the controller's), and the controller applies only measurements that key signed.
+The controller's correction state is the run's own (``grain_correction.json`` in
 the bag directory) unless ``--param mpc.correction_file=...`` names one, so nothing a run
 learned leaks into the next. The report gives per part the correction in force at its first
 decision and which parts were measured.
@@ -196,8 +198,13 @@ def run(args: argparse.Namespace) -> int:
     overrides["mpc"].setdefault("correction_file", str(bag_dir / CORRECTION_FILE))
     log_dir = bag_dir.parent / f".{run_id}-logs"
     private_key, public_key, _ = auth.generate_key_pair(log_dir / "keys")
+    # The simulated lab signs its measurements with a key of its own; the controller trusts
+    # only that one (a run's measurements come from its plant's lab and nowhere else).
+    lab_key, lab_public, _ = auth.generate_key_pair(log_dir / "keys", "lab")
     for node, name, value in (("mpc", "signing_key", str(private_key)),
-                              ("plant", "command_public_keys", str(public_key))):
+                              ("plant", "command_public_keys", str(public_key)),
+                              ("plant", "lab_signing_key", str(lab_key)),
+                              ("mpc", "measurement_public_keys", str(lab_public))):
         overrides[node].setdefault(name, value)  # --param may have set them (or "")
     domain, lock = claim_domain()
     lab = (f", lab every {args.measure_every} part(s) (delay {args.lab_delay})"
@@ -228,7 +235,8 @@ def run(args: argparse.Namespace) -> int:
         codes = graph.stop_all(order=("plant", "soft_sensor", "mpc", "recorder"))
         clean_shared_memory()
         lock.close()
-        private_key.unlink(missing_ok=True)  # this run's key: nothing may sign with it later
+        private_key.unlink(missing_ok=True)  # this run's keys: nothing may sign with them
+        lab_key.unlink(missing_ok=True)  # later
     failed = {n: c for n, c in codes.items() if c not in (0, -2)}
     for node, c in failed.items():
         print(f"deepforge run: {node} exited with {c}; log: {graph.processes[node].log_path}",

@@ -36,6 +36,8 @@
     lab_every_n: 0            # simulated lab: measure every N-th finished part (0 = no lab)
     lab_delay_parts: 0        # a part's measurement is published when N more parts are done
     lab_method: "simulated metallography (FE plant, all field-A nodes)"
+    lab_signing_key: ""       # simulated lab: private key file (mode 0600) its measurements are
+                              # signed with; "" = unsigned
 
 /**/soft_sensor:
   ros__parameters:
@@ -83,6 +85,8 @@
                               # learned from measured parts; 0 = the spec's fixed safety margin
     press_id: ""              # the press the correction belongs to; "" = the namespace (press1)
     correction_file: ""       # "" = $ROS_HOME/deepforge/grain_correction_<press_id>.json
+    measurement_public_keys: ""  # lab public key file(s), comma-separated: only measurements
+                              # they signed are applied; "" = unsigned measurements are applied
 
 /**/recorder:
   ros__parameters:

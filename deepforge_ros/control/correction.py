@@ -73,6 +73,8 @@ FORMAT_VERSION = 1
 GRAIN_SIZE_RANGE_UM = (1.0, 1000.0)
 RISK_RANGE = (1.0e-4, 0.5)  # the chance constraint's risk: (0, 0.5], 1e-4 the smallest
 METHOD_MAX_CHARS = 200
+KEY_ID_MAX_CHARS = 64  # a signed measurement's key id (16 hex digits in use)
+SIGNATURE_MAX_BYTES = 64  # an Ed25519 signature
 PREDICTIONS_KEPT = 2000  # parts whose prediction is kept for a late measurement (~1.5 days)
 MEASURED_KEPT = 2000  # workpiece ids of applied measurements (a repeat is refused)
 LOG_KEPT = 200  # updates kept in the state file's log
@@ -101,6 +103,10 @@ class Measurement:
         method: how it was measured (for example "ASTM E112 linear intercept").
         measured_at_ns: when the lab measured it (Unix ns; 0 if unknown).
         press_id: the press the part was forged on ("" = the receiver's press).
+        key_id, signature: the lab's Ed25519 key id and signature of the other fields
+            (``graph.auth.MeasurementSigner``; empty: unsigned). This module does not check
+            them: the graph layer's ``MeasurementVerifier`` does, before a measurement is
+            applied.
     """
 
     workpiece_id: str
@@ -110,6 +116,8 @@ class Measurement:
     method: str = ""
     measured_at_ns: int = 0
     press_id: str = ""
+    key_id: str = ""
+    signature: bytes = b""
 
     def validated(self) -> Measurement:
         """This measurement, checked; raises ``MeasurementError`` naming the first problem."""
@@ -136,6 +144,10 @@ class Measurement:
                                    f"{METHOD_MAX_CHARS} characters")
         if self.measured_at_ns < 0:
             raise MeasurementError(f"{self.workpiece_id}: measured_at_ns is negative")
+        if len(self.key_id) > KEY_ID_MAX_CHARS or len(self.signature) > SIGNATURE_MAX_BYTES:
+            raise MeasurementError(f"{self.workpiece_id}: key id or signature too long (at "
+                                   f"most {KEY_ID_MAX_CHARS} characters, "
+                                   f"{SIGNATURE_MAX_BYTES} bytes)")
         return self
 
 

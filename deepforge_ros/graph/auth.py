@@ -17,6 +17,11 @@ Keys: ``generate_key_pair`` writes ``<name>.key`` (PKCS#8 PEM, mode 0600) and ``
 (SubjectPublicKeyInfo PEM); the key id is the first 8 bytes of the SHA-256 of the raw public
 key, in hex. ``load_signer`` refuses a private key file that its group or others can read.
 
+Measurements of finished parts (``PartMeasurement``) are signed the same way by the lab
+(``MeasurementSigner``, ``canonical_measurement``: a domain tag of their own, every field but
+the signature) and checked by the controller (``MeasurementVerifier``). They carry no sequence
+number: the controller applies at most one measurement per part, so a replay changes nothing.
+
 This module imports no rclpy: the nodes, the report and the tests use it as it is.
 """
 
@@ -27,7 +32,7 @@ import os
 import stat
 import struct
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -36,9 +41,11 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from deepforge_ros.control.correction import Measurement
 from deepforge_ros.graph.data import DETAIL_MAX_CHARS, Command
 
 DOMAIN_TAG = b"deepforge/WaitTimeCommand/ed25519/v1\x00"
+MEASUREMENT_TAG = b"deepforge/PartMeasurement/ed25519/v1\x00"
 KEY_ID_BYTES = 8
 SIGNATURE_BYTES = 64
 PRIVATE_SUFFIX = ".key"
@@ -101,6 +108,29 @@ def canonical(command: Command, key_id: str | None = None, sequence: int | None 
         _text(command.optimizer), _text(command.model_id),
         struct.pack(">?", bool(command.fallback)),
         _text(command.detail[:DETAIL_MAX_CHARS]),
+    ))
+
+
+def canonical_measurement(measurement: Measurement, key_id: str | None = None) -> bytes:
+    """The bytes a measurement's signature covers: every field but the signature.
+
+    Its own domain tag, so that no signed command is ever a valid signed measurement or the
+    other way round; lengths prefixed, numbers big-endian, grain sizes as float64.
+
+    Args:
+        measurement: the measurement (its own ``key_id`` unless given here).
+        key_id: overrides ``measurement.key_id`` (the signer fills it in).
+    """
+    m = measurement
+    n = len(m.grain_size_um)
+    return b"".join((
+        MEASUREMENT_TAG,
+        _text(m.key_id if key_id is None else key_id),
+        _text(m.workpiece_id), _text(m.press_id), _text(m.method),
+        struct.pack(">q", int(m.measured_at_ns)),
+        struct.pack(">I", len(m.rows)), bytes(int(r) & 0xFF for r in m.rows),
+        struct.pack(">I", len(m.cols)), bytes(int(c) & 0xFF for c in m.cols),
+        struct.pack(">I", n), *(_f64(v) for v in m.grain_size_um),
     ))
 
 
@@ -257,6 +287,63 @@ class CommandSigner:
                        signature=signature)
 
 
+def _signature_problem(keys: PublicKeys, what: str, key_id: str, signature: bytes,
+                       content: Callable[[], bytes]) -> str | None:
+    """Why ``signature`` by ``key_id`` does not prove ``content()`` (None: it does)."""
+    if not signature:
+        return f"unsigned {what} (no signature)"
+    if key_id not in keys:
+        trusted = ", ".join(sorted(keys)) or "none"
+        return f"unknown key id {key_id[:40]!r} (trusted: {trusted})"
+    if len(signature) != SIGNATURE_BYTES:
+        return f"bad signature: {len(signature)} bytes, Ed25519 has {SIGNATURE_BYTES}"
+    try:
+        keys[key_id].verify(signature, content())
+    except InvalidSignature:
+        return (f"bad signature for key {key_id}: the content is not what the key's holder "
+                "signed (a changed field, or a forgery)")
+    return None
+
+
+class MeasurementSigner:
+    """The lab's side: fills in a measurement's key id and signature.
+
+    No sequence number: a measurement names one part, and the controller applies at most one
+    measurement per part (``GrainCorrection.apply``), so a replayed one changes nothing.
+    """
+
+    def __init__(self, private_key: Ed25519PrivateKey) -> None:
+        self._key = private_key
+        self.key_id = key_id_of(private_key.public_key())
+
+    @classmethod
+    def from_file(cls, path: Path | str) -> MeasurementSigner:
+        """A signer with the private key of a PEM file (``load_private_key``).
+
+        Raises:
+            KeyFileError: as ``load_private_key``.
+        """
+        return cls(load_private_key(path))
+
+    def sign(self, measurement: Measurement) -> Measurement:
+        """``measurement`` with this key's id and its signature."""
+        signature = self._key.sign(canonical_measurement(measurement, self.key_id))
+        return replace(measurement, key_id=self.key_id, signature=signature)
+
+
+class MeasurementVerifier:
+    """Checks that a measurement was signed by a trusted lab key and not changed since."""
+
+    def __init__(self, keys: PublicKeys) -> None:
+        self.keys = dict(keys)
+
+    def verify(self, measurement: Measurement) -> str | None:
+        """Why ``measurement`` must be refused as not authentic (None: accept it)."""
+        return _signature_problem(self.keys, "measurement", measurement.key_id,
+                                  measurement.signature,
+                                  lambda: canonical_measurement(measurement))
+
+
 @dataclass(frozen=True)
 class StampWindow:
     """How far a command's stamp may lie from the verifier's clock (sim time)."""
@@ -278,19 +365,8 @@ class CommandVerifier:
 
     def check_signature(self, command: Command) -> str | None:
         """Why ``command``'s signature does not prove it (None: it does); no replay check."""
-        if not command.signature:
-            return "unsigned command (no signature)"
-        if command.key_id not in self.keys:
-            trusted = ", ".join(sorted(self.keys)) or "none"
-            return f"unknown key id {command.key_id[:40]!r} (trusted: {trusted})"
-        if len(command.signature) != SIGNATURE_BYTES:
-            return f"bad signature: {len(command.signature)} bytes, Ed25519 has 64"
-        try:
-            self.keys[command.key_id].verify(command.signature, canonical(command))
-        except InvalidSignature:
-            return (f"bad signature for key {command.key_id}: the content is not what the "
-                    "key's holder signed (a changed field, or a forgery)")
-        return None
+        return _signature_problem(self.keys, "command", command.key_id, command.signature,
+                                  lambda: canonical(command))
 
     def verify(self, command: Command, now_ns: int | None = None) -> str | None:
         """Why ``command`` must be refused as not authentic (None: accept it).

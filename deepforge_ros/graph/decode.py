@@ -121,8 +121,11 @@ def measurement_from_msg(msg: Any) -> Measurement:
         rows = tuple(int(r) for r in msg.rows)
         cols = tuple(int(c) for c in msg.cols)
         values = tuple(float(v) for v in msg.grain_size_um)
+        # key_id and signature: absent in bags recorded before measurements were signed.
         measurement = Measurement(str(msg.workpiece_id), rows, cols, values, str(msg.method),
-                                  int(msg.measured_at_ns), str(msg.press_id))
+                                  int(msg.measured_at_ns), str(msg.press_id),
+                                  str(getattr(msg, "key_id", "")),
+                                  bytes(getattr(msg, "signature", b"")))
     except (AttributeError, TypeError, ValueError) as error:
         raise MeasurementError(f"malformed part measurement: {error}") from None
     return measurement.validated()

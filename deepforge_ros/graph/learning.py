@@ -16,9 +16,15 @@ arrived but that is not recorded yet is held until it is, and refused when the n
 fields come first. A measurement the publisher's history delivers again (the controller
 restarted) is recognized and ignored.
 
+Signed measurements (SECURITY.md): a keeper given a ``MeasurementVerifier`` applies only
+measurements signed by one of its lab keys and unchanged since; any other is refused with the
+reason and changes nothing. Without one, every valid measurement is applied (and the status
+says so).
+
 ``SimulatedLab`` is the metallography of ``plant_node``: every N-th finished part is measured
 on the plant's true final grain-size field, at every node of field A, and released when D more
-parts have finished (the lab's delay), or at the end of the run.
+parts have finished (the lab's delay), or at the end of the run; with a ``MeasurementSigner``
+it signs what it releases.
 
 Plain Python: no rclpy.
 """
@@ -44,6 +50,7 @@ from deepforge_ros.control.correction import (
     all_nodes,
     measurement_of,
 )
+from deepforge_ros.graph.auth import MeasurementSigner, MeasurementVerifier
 from deepforge_ros.graph.data import CorrectionStatus, Event, Fields, Phase, Source
 from deepforge_ros.spec import PartSpec
 
@@ -99,11 +106,15 @@ class CorrectionKeeper:
         spec: the part spec (field A).
         risk: the controller's risk (``MPCSettings.risk``); None: the fixed margin.
         fixed_margin_um: the margin planned with when ``risk`` is None.
+        verifier: the lab keys a measurement must be signed with; None: unsigned measurements
+            are applied.
     """
 
     def __init__(self, correction: GrainCorrection, path: Path | str | None, spec: PartSpec,
-                 risk: float | None, fixed_margin_um: float) -> None:
+                 risk: float | None, fixed_margin_um: float,
+                 verifier: MeasurementVerifier | None = None) -> None:
         self.correction = correction
+        self.verifier = verifier
         self.path = None if path is None else Path(path)
         self.spec = spec
         self.risk = risk
@@ -120,7 +131,8 @@ class CorrectionKeeper:
 
     @classmethod
     def open(cls, path: Path | str, press_id: str, spec: PartSpec, risk: float | None,
-             fixed_margin_um: float) -> tuple[CorrectionKeeper, str]:
+             fixed_margin_um: float, verifier: MeasurementVerifier | None = None
+             ) -> tuple[CorrectionKeeper, str]:
         """Load the press's state file (``GrainCorrection.open``: never raises).
 
         Returns:
@@ -130,7 +142,7 @@ class CorrectionKeeper:
         path = Path(path)
         existed = path.exists()
         correction, note = GrainCorrection.open(path, press_id)
-        keeper = cls(correction, path, spec, risk, fixed_margin_um)
+        keeper = cls(correction, path, spec, risk, fixed_margin_um, verifier)
         if existed and note:
             keeper.start_problem = note
         keeper.detail = note or f"loaded {path}: {correction.describe()}"
@@ -190,14 +202,19 @@ class CorrectionKeeper:
                        received_at_ns: int | None = None) -> Outcome:
         """A measured part: applied to the correction, held for its prediction, or refused.
 
-        A refused one (invalid, unknown part, no node in field A, another press's, a second
-        measurement of a part) changes nothing and gives a one-line warning.
+        A refused one (invalid, not signed by a trusted lab key when the keeper has a
+        verifier, unknown part, no node in field A, another press's, a second measurement of
+        a part) changes nothing and gives a one-line warning.
         """
         try:
             m = measurement.validated()
         except MeasurementError as error:
             return self._refused(str(error))
         workpiece = m.workpiece_id
+        if self.verifier is not None:
+            reason = self.verifier.verify(m)
+            if reason is not None:
+                return self._refused(f"{workpiece}: {reason}")
         if self._redelivered(m):
             return Outcome(info=[f"{workpiece}: measurement applied already (delivered again), "
                                  "ignored"])
@@ -309,7 +326,14 @@ class CorrectionKeeper:
                 "correction_margin_um": f"{self.margin_um():.3f}",
                 "correction_parts_recorded": c.parts_recorded,
                 "correction_file": "" if self.path is None else str(self.path),
-                "correction_last_refused": self.last_refused}
+                "correction_last_refused": self.last_refused,
+                "measurement_keys": self.trusted_labs()}
+
+    def trusted_labs(self) -> str:
+        """The lab key ids a measurement must be signed with, or that none is required."""
+        if self.verifier is None:
+            return "none: unsigned measurements are applied"
+        return ", ".join(sorted(self.verifier.keys)) or "none trusted: every measurement refused"
 
 
 class SimulatedLab:
@@ -321,10 +345,11 @@ class SimulatedLab:
         method: the method the measurements name.
         spec: the part spec (field A: the nodes measured).
         press_id: the press the parts were forged on.
+        signer: signs the measurements it releases (None: unsigned).
     """
 
     def __init__(self, every_n: int, delay_parts: int, method: str, spec: PartSpec,
-                 press_id: str = "") -> None:
+                 press_id: str = "", signer: MeasurementSigner | None = None) -> None:
         if every_n < 0 or delay_parts < 0:
             raise ValueError(f"lab every_n {every_n} and delay_parts {delay_parts} must be >= 0")
         self.every_n = int(every_n)
@@ -332,6 +357,7 @@ class SimulatedLab:
         self.method = method
         self.nodes = all_nodes(spec)
         self.press_id = press_id
+        self.signer = signer
         self.finished = 0
         self.pending: list[tuple[int, Measurement]] = []
 
@@ -350,9 +376,14 @@ class SimulatedLab:
                 workpiece_id, grain, self.nodes, self.method, 0, self.press_id)))
         due = [m for n, m in self.pending if n + self.delay_parts <= self.finished]
         self.pending = [(n, m) for n, m in self.pending if n + self.delay_parts > self.finished]
-        return [replace(m, measured_at_ns=now_ns) for m in due]
+        return self._release(due, now_ns)
 
     def flush(self, now_ns: int = 0) -> list[Measurement]:
         """The end of the run: every measurement not released yet."""
         due, self.pending = [m for _, m in self.pending], []
-        return [replace(m, measured_at_ns=now_ns) for m in due]
+        return self._release(due, now_ns)
+
+    def _release(self, due: list[Measurement], now_ns: int) -> list[Measurement]:
+        """Stamp ``due`` with the release time, signed when the lab has a key."""
+        stamped = [replace(m, measured_at_ns=now_ns) for m in due]
+        return stamped if self.signer is None else [self.signer.sign(m) for m in stamped]

@@ -148,6 +148,8 @@ def measurement_to_msg(measurement: Measurement, stamp: int = 0,
     msg.rows = array.array("B", m.rows)
     msg.cols = array.array("B", m.cols)
     msg.grain_size_um = array.array("d", m.grain_size_um)
+    msg.key_id = m.key_id
+    msg.signature = m.signature
     return msg
 
 

@@ -18,6 +18,10 @@ change. A refused measurement or a failed save is a warning on ``/diagnostics``.
 With ``signing_key`` (an Ed25519 private key file, mode 0600: ``deepforge keys generate``) every
 command is signed (``deepforge_ros.graph.auth``): key id, sequence number and signature, which
 the press checks against the public key it trusts. Empty: commands go out unsigned.
+
+With ``measurement_public_keys`` (the lab's Ed25519 public key files) only measurements signed
+by one of those keys and unchanged since are applied; any other is refused with the reason on
+``/diagnostics``. Empty: every valid measurement is applied, and the log says so at start.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from deepforge_msgs.msg import (
 from deepforge_ros import layout
 from deepforge_ros.control.correction import RISK_RANGE, MeasurementError
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
-from deepforge_ros.graph import topics
+from deepforge_ros.graph import auth, topics
 from deepforge_ros.graph.auth import CommandSigner
 from deepforge_ros.graph.data import Command
 from deepforge_ros.graph.decider import Decider
@@ -98,6 +102,9 @@ PARAMS = (
     Param("correction_file", "state file of the correction learned from measured parts; "
           "empty = $ROS_HOME/deepforge/grain_correction_<press_id>.json (ROS_HOME default "
           "~/.ros)", read_only=True),
+    Param("measurement_public_keys", "Ed25519 public key files of the lab(s) whose signed "
+          "measurements are applied, comma-separated; empty = unsigned measurements are "
+          "applied", read_only=True),
 )
 
 
@@ -114,8 +121,12 @@ class MPCNode(DeepForgeNode):
         settings = self._settings(self.values())
         self.press_id = str(self.param("press_id")) or press_id_of(self.get_namespace())
         path = str(self.param("correction_file")) or default_correction_file(self.press_id)
+        labs = auth.load_public_keys(auth.split_paths(str(self.param(
+            "measurement_public_keys"))))
         self.keeper, note = CorrectionKeeper.open(path, self.press_id, self.spec,
-                                                  settings.risk, self._fixed_margin(settings))
+                                                  settings.risk, self._fixed_margin(settings),
+                                                  auth.MeasurementVerifier(labs) if labs
+                                                  else None)
         if note:
             self.get_logger().warning(note)
         self.decider = Decider(WaitTimeMPC(self.sensor, settings,
@@ -141,7 +152,8 @@ class MPCNode(DeepForgeNode):
                                f"{self.sensor.model_id}, commands "
                                + (f"signed with key {self.signer.key_id}" if self.signer
                                   else "unsigned")
-                               + f"; {self._planning()}; correction {self.keeper.path}")
+                               + f"; {self._planning()}; correction {self.keeper.path}; "
+                               f"measurement keys: {self.keeper.trusted_labs()}")
 
     def _warm_up(self) -> None:
         """Make one throw-away decision, so the first real one does not pay for warming up.

@@ -14,3 +14,9 @@ int64 measured_at_ns             # when the lab measured it, Unix time in ns; 0 
 uint8[] rows                     # node row of each measured position, 0..20
 uint8[] cols                     # node column of each measured position, 0..10
 float64[] grain_size_um          # measured mean austenite grain size at each position, um
+
+# Authentication (SECURITY.md, "Signed measurements"): the lab signs every field above except the
+# header with its Ed25519 key; a controller given measurement_public_keys applies only
+# measurements that verify with one of them.
+string key_id                    # signing key: first 8 bytes of SHA-256(public key), hex; "" unsigned
+uint8[] signature                # Ed25519 signature (64 bytes) of the canonical encoding; empty = none
