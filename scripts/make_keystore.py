@@ -15,18 +15,25 @@ Layout (as ``ros2 security create_keystore`` + ``create_enclave`` write it)::
 
 Enclaves: ``/deepforge/<node>`` (or ``/deepforge/<press>/<node>`` with ``--press``) for plant,
 soft_sensor, mpc and recorder, plus ``operator`` (an HMI: reads every topic and parameter,
-writes nothing). Each grant allows exactly the topics the node uses by the topic contract
-(deepforge_ros/graph/topics.py), its own parameter services and the ROS graph topics, and
-denies everything else: only the mpc enclave may publish ``press/wait_time_cmd``, nobody
-may call ``set_parameters`` of another node. Governance: no unauthenticated participants,
-join and read/write access control, discovery, liveliness and data encrypted (SROS2's
-default). Keys are EC P-256, certificates SHA-256; private keys are mode 0600.
+writes nothing) and ``lab`` (the lab's client, ``deepforge measure``: publishes part
+measurements and nothing else of the graph). Each grant allows exactly the topics the node
+uses by the topic contract (deepforge_ros/graph/topics.py), its own parameter services and the
+ROS graph topics, and denies everything else: only the mpc enclave may publish
+``press/wait_time_cmd``, only the plant (its simulated lab) and the lab part measurements,
+nobody may call ``set_parameters`` of another node. Governance: no unauthenticated
+participants, join and read/write access control, discovery, liveliness and data encrypted
+(SROS2's default). Keys are EC P-256, certificates SHA-256; private keys are mode 0600.
 
 Command keys (application-level authentication, SECURITY.md, independent of DDS Security): per
 press, the controller's Ed25519 key pair for signing wait-time commands, the private key in the
 mpc enclave (``command.key``, mode 0600) and its public key in the plant enclave
 (``command.pub``): ``mpc_node -p signing_key:=.../mpc/command.key`` and ``plant_node -p
-command_public_keys:=.../plant/command.pub`` (``--no-command-keys`` leaves them out).
+command_public_keys:=.../plant/command.pub``. Measurement keys, the same way: per press, the
+lab's Ed25519 key pair for signing part measurements, the private key in the lab enclave
+(``measurement.key``, mode 0600) and its public key in the mpc enclave (``measurement.pub``):
+``deepforge measure --key .../lab/measurement.key`` and ``mpc_node -p
+measurement_public_keys:=.../mpc/measurement.pub`` (``--no-command-keys`` leaves both pairs
+out).
 
 A node uses its enclave with ``--ros-args --enclave /deepforge/mpc`` and
 ``ROS_SECURITY_KEYSTORE=KEYSTORE ROS_SECURITY_ENABLE=true ROS_SECURITY_STRATEGY=Enforce``, on
@@ -46,10 +53,12 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from xml.sax.saxutils import escape
 
+from deepforge_ros.commands.measure import NODE_NAME as LAB_CLIENT_NODE
 from deepforge_ros.graph import auth, topics
 
 NODES = (topics.PLANT_NODE, topics.SOFT_SENSOR_NODE, topics.MPC_NODE, topics.RECORDER_NODE)
 OPERATOR = "operator"
+LAB = "lab"  # the enclave of the lab's client (deepforge measure, node LAB_CLIENT_NODE)
 # Which contract topics each node publishes and subscribes (README, "The ROS 2 graph").
 PUBLISHES: dict[str, tuple[topics.Topic, ...]] = {
     topics.PLANT_NODE: (topics.IR_IMAGE, topics.PRESS_EVENTS, topics.GROUND_TRUTH,
@@ -119,6 +128,16 @@ def operator_grant(press: str | None) -> Grant:
     grant.publish += ["rt/rosout", "rt/parameter_events"]
     grant.publish += [f"rq/{ns}/*/{service}Request" for service in READ_SERVICES]
     grant.subscribe += [f"rr/{ns}/*/{service}Reply" for service in READ_SERVICES]
+    return grant
+
+
+def lab_grant(press: str | None) -> Grant:
+    """The lab's client: publishes part measurements; reads and writes nothing else."""
+    ns = press or "*"
+    grant = Grant(f"/deepforge/{press}/{LAB}" if press else f"/deepforge/{LAB}")
+    grant.publish += dds_topic(topics.PART_MEASUREMENTS, ns)
+    grant.publish += ["rt/rosout", "rt/parameter_events", f"rr/{ns}/{LAB_CLIENT_NODE}/*Reply"]
+    grant.subscribe += ["rt/parameter_events", f"rq/{ns}/{LAB_CLIENT_NODE}/*Request"]
     return grant
 
 
@@ -256,9 +275,9 @@ def create_keystore(root: Path, presses: list[str], days: int = VALID_DAYS) -> l
     (enclaves / "governance.xml").write_text(GOVERNANCE_XML, encoding="utf-8")
     ssl.sign(enclaves / "governance.xml", enclaves / "governance.p7s", ca_cert, ca_key)
 
-    grants = ([g for press in presses for g in
-               [*(node_grant(n, press) for n in NODES), operator_grant(press)]]
-              if presses else [*(node_grant(n, None) for n in NODES), operator_grant(None)])
+    each: list[str | None] = [*presses] or [None]  # None: one enclave per role, any press
+    grants = [g for press in each for g in
+              [*(node_grant(n, press) for n in NODES), operator_grant(press), lab_grant(press)]]
     now = datetime.now(UTC).replace(microsecond=0)
     with tempfile.TemporaryDirectory() as scratch:
         extensions = Path(scratch) / "identity.ext"
@@ -287,17 +306,23 @@ def create_keystore(root: Path, presses: list[str], days: int = VALID_DAYS) -> l
     return [g.enclave for g in grants]
 
 
+# Application-level key pairs: (name, the enclave holding the private key, the one trusting it).
+SIGNING_KEYS = (("command", topics.MPC_NODE, topics.PLANT_NODE),
+                ("measurement", LAB, topics.MPC_NODE))
+
+
 def create_command_keys(root: Path, presses: list[str]) -> list[str]:
-    """Per press (or one for any press), the controller's command key pair: the private key
-    into the mpc enclave, the public key into the plant enclave; returns "enclave: key id"."""
+    """Per press (or one for any press), the controller's command key pair (private key in the
+    mpc enclave, public key in the plant's) and the lab's measurement key pair (private key in
+    the lab enclave, public key in the mpc's); returns "press: name key id" lines."""
     made = []
     for press in presses or [""]:
         prefix = root / "enclaves" / "deepforge" / press
-        _, public, key_id = auth.generate_key_pair(prefix / topics.MPC_NODE, "command")
-        plant_dir = prefix / topics.PLANT_NODE
-        (plant_dir / public.name).write_bytes(public.read_bytes())
-        public.unlink()  # the controller needs only its private key
-        made.append(f"{press or 'any press'}: command key {key_id}")
+        for name, signer, verifier in SIGNING_KEYS:
+            _, public, key_id = auth.generate_key_pair(prefix / signer, name)
+            (prefix / verifier / public.name).write_bytes(public.read_bytes())
+            public.unlink()  # the signer needs only its private key
+            made.append(f"{press or 'any press'}: {name} key {key_id}")
     return made
 
 
@@ -309,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
                         "to its own press's topics (default: one per node, any press)")
     parser.add_argument("--days", type=int, default=VALID_DAYS, help="certificate validity")
     parser.add_argument("--no-command-keys", action="store_true",
-                        help="no Ed25519 command key pair (mpc: command.key, plant: command.pub)")
+                        help="no Ed25519 key pairs (mpc: command.key, plant: command.pub; "
+                        "lab: measurement.key, mpc: measurement.pub)")
     args = parser.parse_args(argv)
     presses = [p.strip("/") for p in args.press]
     names = create_keystore(args.keystore, presses, args.days)

@@ -30,7 +30,8 @@ from deepforge_ros.launching import NodeGraph, executable
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "make_keystore.py"
 NODES = ("plant", "soft_sensor", "mpc", "recorder")
-ENCLAVES = [f"/deepforge/{n}" for n in (*NODES, "operator")]
+ENCLAVES = [f"/deepforge/{n}" for n in (*NODES, "operator", "lab")]
+LAB_CLIENT = "deepforge_measure"  # the node `deepforge measure` runs as, in the lab enclave
 # What rmw_fastrtps loads from an enclave directory (rmw_fastrtps_shared_cpp, security files).
 RMW_FILES = ("identity_ca.cert.pem", "cert.pem", "key.pem", "permissions_ca.cert.pem",
              "governance.p7s", "permissions.p7s")
@@ -210,7 +211,7 @@ def test_the_keystore_has_the_sros2_layout(keystore: Path) -> None:
     assert not [p for p in enclaves.rglob("*") if p.name.startswith("ca.key")]
 
 
-def test_the_keystore_holds_one_command_key_pair_per_press_split_between_mpc_and_plant(
+def test_the_keystore_holds_a_command_and_a_lab_key_pair_per_press_each_split_in_two(
         keystore: Path, press_keystore: Path) -> None:
     from deepforge_ros.graph import auth
 
@@ -226,6 +227,21 @@ def test_the_keystore_holds_one_command_key_pair_per_press_split_between_mpc_and
             assert not list((base / "plant").glob("*.key"))  # the press holds no private key
             ids.add(signer.key_id)
     assert len(ids) == 3  # one controller key per press: press1's cannot command press2
+    # And one lab key per press: the private key in the lab enclave, the public key in the mpc
+    # enclave (the controller verifies, it cannot sign a measurement).
+    lab_ids = set()
+    for root, prefixes in ((keystore, [""]), (press_keystore, ["sec1/", "sec2/"])):
+        for prefix in prefixes:
+            base = root / "enclaves" / "deepforge" / prefix
+            private = base / "lab" / "measurement.key"
+            assert private.stat().st_mode & 0o777 == 0o600
+            lab_signer = auth.MeasurementSigner.from_file(private)
+            assert list(auth.load_public_keys([base / "mpc" / "measurement.pub"])) == [
+                lab_signer.key_id]
+            assert not (base / "mpc" / "measurement.key").exists()
+            assert not (base / "lab" / "measurement.pub").exists()
+            lab_ids.add(lab_signer.key_id)
+    assert len(lab_ids) == 3 and not lab_ids & ids
 
 
 def test_certificates_and_signed_documents_verify_against_the_keystore_ca(
@@ -293,9 +309,18 @@ def test_only_the_mpc_enclave_may_publish_wait_time_commands(keystore: Path,
     assert who(shared, "publish", "rq/press1/plant/get_parametersRequest") == {
         "/deepforge/operator"}
     assert all(not g.default_allow for g in shared.values())
+    # Part measurements move the controller's margin: only the plant's simulated lab and the
+    # lab's client may publish them, and the lab's client nothing else of the graph.
+    assert who(shared, "publish", "rt/press1/quality/part_measurements") == {
+        "/deepforge/plant", "/deepforge/lab"}
+    lab = shared["/deepforge/lab"]
+    for topic in ("press/wait_time_cmd", "press/events", "deepforge/fields",
+                  "deepforge/grain_correction", "ir_camera/image"):
+        assert not lab.allows("publish", f"rt/press1/{topic}")
+        assert not lab.allows("subscribe", f"rt/press1/{topic}")
     # Per press: the MPC of press sec1 cannot command press sec2.
     per_press = grants(press_keystore)
-    assert len(per_press) == 10
+    assert len(per_press) == 12
     for press in ("sec1", "sec2"):
         assert who(per_press, "publish", f"rt/{press}/press/wait_time_cmd") == {
             f"/deepforge/{press}/mpc"}
@@ -306,6 +331,7 @@ def test_only_the_mpc_enclave_may_publish_wait_time_commands(keystore: Path,
 def test_the_grants_cover_every_endpoint_the_real_nodes_create(
         press_keystore: Path, tmp_path: Path) -> None:
     """Started without security (it cannot be enabled here), the four nodes of press sec1
+    and the lab's client (`deepforge measure`, waiting for a controller that never comes)
     show the DDS endpoints they create; each must be allowed by its enclave's grant, or the
     node would be cut off on a secured deployment."""
     import rclpy
@@ -321,28 +347,40 @@ def test_the_grants_cover_every_endpoint_the_real_nodes_create(
     rclpy.init(context=context)
     probe = rclpy.create_node("security_probe", context=context)
     endpoints: dict[str, dict[str, set[str]]] = {}
+    enclave = dict.fromkeys(NODES) | {LAB_CLIENT: "lab"}
+    csv = tmp_path / "lab.csv"
+    csv.write_text("workpiece_id,row,col,grain_size_um\nsec1-000001,10,3,33.0\n")
+    lab = None
     try:
         graph.start(NODES)
+        lab = subprocess.Popen([str(executable("deepforge")), "measure", str(csv),
+                                "--namespace", "sec1", "--controller", "nobody", "--timeout",
+                                "90"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env=dict(os.environ))
         for node in ("mpc", "soft_sensor"):  # endpoints made, models loaded
             assert graph.wait_for_output(node, "ready", 60.0), graph.processes[node].output()
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline:
-            endpoints = {node: _endpoints(probe, node, "/sec1") for node in NODES}
+            endpoints = {node: _endpoints(probe, node, "/sec1") for node in enclave}
             if "rt/sec1/press/wait_time_cmd" in endpoints["mpc"]["publish"] and all(
                     e["subscribe"] and any(t.startswith("rq/") for t in e["subscribe"])
                     for e in endpoints.values()):
                 time.sleep(1.0)  # discovery settles: take the final picture
-                endpoints = {node: _endpoints(probe, node, "/sec1") for node in NODES}
+                endpoints = {node: _endpoints(probe, node, "/sec1") for node in enclave}
                 break
             time.sleep(0.2)
     finally:
+        if lab is not None:
+            lab.terminate()
+            lab.wait(timeout=30)
         probe.destroy_node()
         rclpy.try_shutdown(context=context)
         graph.stop_all()
     assert "rt/sec1/press/wait_time_cmd" in endpoints["plant"]["subscribe"], endpoints
     assert len(endpoints["recorder"]["subscribe"]) >= 9
+    assert "rt/sec1/quality/part_measurements" in endpoints[LAB_CLIENT]["publish"], endpoints
     for node, actions in endpoints.items():
-        grant = per_press[f"/deepforge/sec1/{node}"]
+        grant = per_press[f"/deepforge/sec1/{enclave[node] or node}"]
         for action, names in actions.items():
             refused = sorted(n for n in names if not grant.allows(action, n))
             assert not refused, (node, action, refused)
