@@ -8,7 +8,7 @@ figures set the run-to-run correction's prior (``deepforge_ros.control.correctio
 docs/control.md). Writes docs/results/decision_errors.json.
 
 Run: `source env.sh && python scripts/decision_errors.py data/nominal_300.npz
-data/calib_300.npz data/variants/*.npz` (about a minute).
+data/calib_300.npz data/variants/*.npz` (about 10 s; the datasets: docs/uncertainty.md).
 """
 
 from __future__ import annotations
