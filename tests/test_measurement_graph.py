@@ -365,6 +365,12 @@ def test_malformed_measurements_are_refused_with_the_reason_on_diagnostics(
 
 
 # ------------------------------------------------------------------ deepforge run with a lab
+def graph_log(bag: Path, node: str) -> str:
+    """The log of one node of a `deepforge run` (moved into the bag directory after it)."""
+    return "".join(p.read_text(errors="replace") for p in sorted((bag / "logs").glob(
+        f"{node}*.log")))
+
+
 def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> None:
     """`deepforge run` on a press that grows grains faster than the trained plant, its lab
     measuring every part: the controller applies each measurement, the report gives each part
@@ -407,6 +413,21 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
     state = GrainCorrection.load(bag / "grain_correction.json", "press1")
     assert state.measurements == 2
     assert not (ros_home / "deepforge").exists()  # nothing leaked there
+    # The run's lab signed its measurements: the controller trusted its key only, and the key
+    # stays beside the bag (the private one is gone).
+    assert (bag / "lab.pub").is_file() and not list(bag.rglob("lab.key"))
+    assert "measurement keys: " in graph_log(bag, "mpc")
     rerun = deepforge("replay", str(bag), "--rerun", "--json")
     assert rerun.returncode == 0, rerun.stdout[-2000:] + rerun.stderr[-2000:]
-    assert json.loads(rerun.stdout)["identical"]
+    again = json.loads(rerun.stdout)
+    assert again["identical"] and again["lab_public_keys"] == [str(bag / "lab.pub")]
+    assert again["presses"]["/press1"]["measurements"] == {"applied": 2, "refused": []}
+    # Checked with another lab's key, the same measurements are refused (not applied as the
+    # controller applied them), and the report says why.
+    from deepforge_ros.graph import auth
+
+    _, other, other_id = auth.generate_key_pair(tmp_path / "other", "lab")
+    foreign = deepforge("replay", str(bag), "--rerun", "--json", "--lab-public-key", str(other))
+    refused = json.loads(foreign.stdout)["presses"]["/press1"]["measurements"]
+    assert refused["applied"] == 0 and len(refused["refused"]) == 2
+    assert all("unknown key id" in r and other_id in r for r in refused["refused"])

@@ -22,7 +22,11 @@ commands against the recorded ones: identical for the same checkpoint and settin
 checks that the press applied the controller's commands (the waits of the recorded
 ``WAIT_END`` events against the commands whose signature verifies with ``--public-key``, by
 default the bag directory's ``controller.pub`` that ``deepforge run`` leaves there) and lists
-every command the press rejected; exit status 1 on any difference or rejection.
+every command the press rejected; exit status 1 on any difference or rejection. The recorded
+part measurements update the re-run controller's correction only when they verify with
+``--lab-public-key`` (default: the bag directory's ``lab.pub``, if there; none: every valid one
+is applied), as the controller applied only those; the report counts the applied and lists
+the refused.
 """
 
 from __future__ import annotations
@@ -85,6 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--rerun: the controller's public key file (repeatable); only "
                         "commands it verifies count as the controller's (default: "
                         "controller.pub in the bag directory, if there)"),
+    parser.add_argument("--lab-public-key", action="append", default=[], metavar="FILE",
+                        help="--rerun: the lab's public key file (repeatable); only "
+                        "measurements it verifies update the correction (default: lab.pub "
+                        "in the bag directory, if there; none: every valid measurement)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -312,12 +320,17 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
     from deepforge_ros.graph.rerun import RerunSettings, rerun
     from deepforge_ros.model.inference import SoftSensor
 
-    key_files = [Path(f) for f in getattr(args, "public_key", [])]
-    if not key_files:
-        folder = Path(reader.path)
-        beside = (folder if folder.is_dir() else folder.parent) / auth.RUN_PUBLIC_KEY_NAME
-        key_files = [beside] if beside.is_file() else []
-    keys = auth.load_public_keys(key_files)  # KeyFileError is a ValueError: one line, exit 2
+    folder = Path(reader.path)
+    folder = folder if folder.is_dir() else folder.parent
+
+    def key_files_of(option: str, beside: str) -> list[Path]:
+        given = [Path(f) for f in getattr(args, option, [])]
+        return given or ([folder / beside] if (folder / beside).is_file() else [])
+
+    key_files = key_files_of("public_key", auth.RUN_PUBLIC_KEY_NAME)
+    lab_files = key_files_of("lab_public_key", auth.LAB_PUBLIC_KEY_NAME)
+    # KeyFileError is a ValueError: one line, exit 2.
+    keys, labs = auth.load_public_keys(key_files), auth.load_public_keys(lab_files)
     camera = camera_source(reader.summary, getattr(args, "camera_topic", None))
     sensor = SoftSensor.load(args.checkpoint or None)
     settings = RerunSettings(raw_scale=args.raw_scale, raw_offset=args.raw_offset)
@@ -331,9 +344,10 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
 
     stream = ((*contract_name(message.topic), decoded, message.log_time_ns)
               for message, decoded in recorded_inputs(reader, names))
-    result = rerun(stream, sensor, settings, keys or None)
+    result = rerun(stream, sensor, settings, keys or None, labs or None)
     result["bag"] = str(reader.path)
     result["public_keys"] = [str(f) for f in key_files]
+    result["lab_public_keys"] = [str(f) for f in lab_files]
     return result
 
 
@@ -399,6 +413,11 @@ def format_rerun(result: dict[str, Any]) -> str:
             mark = "" if d["same"] else "  <- differs"
             lines.append(f"  {d['workpiece_id']} wait {d['stroke_index']}: recorded "
                          f"{d['recorded']} rerun {d['rerun']}{mark}")
+        measured = press.get("measurements", {})
+        if measured.get("applied") or measured.get("refused"):
+            lines.append(f"  measurements: {measured['applied']} applied to the correction, "
+                         f"{len(measured['refused'])} refused")
+            lines += [f"    {reason}" for reason in measured["refused"]]
         if "commands_audit" in press:
             lines += format_audit(press["commands_audit"])
     return "\n".join(lines)

@@ -11,7 +11,8 @@ preheated below their steady temperature, the dies carried from part to part by 
 
 Commands are authenticated: each run gets a fresh Ed25519 key pair (``graph.auth``); the MPC
 signs with the private key (deleted after the run), the press trusts only the public key, which
-stays in the bag directory as ``controller.pub`` for the report and ``replay --rerun``.
+stays in the bag directory as ``controller.pub`` for the report and ``replay --rerun`` (the
+lab's, likewise, as ``lab.pub``).
 ``--param mpc.signing_key='""' --param plant.command_public_keys='""'`` runs unauthenticated.
 
 Learning from measured parts: ``--press NAME`` simulates a press of the variant suite instead
@@ -252,6 +253,9 @@ def run(args: argparse.Namespace) -> int:
                for f in auth.split_paths(str(overrides["plant"]["command_public_keys"] or ""))]
     if run_key in trusted:
         (bag_dir / auth.RUN_PUBLIC_KEY_NAME).write_bytes(run_key.read_bytes())
+    if Path(str(overrides["mpc"]["measurement_public_keys"] or "")) == lab_public:
+        (bag_dir / auth.LAB_PUBLIC_KEY_NAME).write_bytes((logs / "keys" / lab_public.name)
+                                                        .read_bytes())
     presses = run_report.read_run(bag_messages(bag_dir), auth.load_public_keys(trusted) or None,
                                   bag_decoder(bag_dir))
     summary = run_report.summarize(presses)

@@ -51,6 +51,7 @@ SIGNATURE_BYTES = 64
 PRIVATE_SUFFIX = ".key"
 PUBLIC_SUFFIX = ".pub"
 RUN_PUBLIC_KEY_NAME = "controller.pub"  # beside a run's bag: the key its commands verify with
+LAB_PUBLIC_KEY_NAME = "lab.pub"  # beside a run's bag: the key its lab's measurements verify with
 NS = 1_000_000_000
 
 PublicKeys = Mapping[str, Ed25519PublicKey]

@@ -18,12 +18,14 @@ foreign command.
 Measured parts: the recorded ``quality/part_measurements`` update the controller's correction
 as they did in the run (``graph.learning.CorrectionKeeper``, in memory), from the prior: a run
 of ``deepforge run`` starts from its own, empty state. The controller's risk is the one its
-recorded ``deepforge/grain_correction`` states (0: the fixed margin), from then on.
+recorded ``deepforge/grain_correction`` states (0: the fixed margin), from then on. Given the
+lab's public keys, only measurements they verify are applied, as a controller with
+``measurement_public_keys`` applied only those; the diff counts the applied measurements and
+lists the refused with their reasons.
 """
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -34,7 +36,7 @@ from deepforge_ros.control.correction import GrainCorrection, MeasurementError
 from deepforge_ros.control.mpc import MPCSettings, WaitTimeMPC
 from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit
-from deepforge_ros.graph.auth import PublicKeys
+from deepforge_ros.graph.auth import MeasurementVerifier, PublicKeys
 from deepforge_ros.graph.data import Command, Contour, Fields, Frame, Source
 from deepforge_ros.graph.decider import Decider
 from deepforge_ros.graph.estimator import Estimator, Predictor
@@ -58,6 +60,8 @@ class _Press:
     contours: dict[tuple[str, int], Contour] = field(default_factory=dict)
     fields: dict[tuple[str, int], Fields] = field(default_factory=dict)
     frames_rejected: int = 0
+    measurements_applied: int = 0
+    measurements_refused: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,8 @@ class RerunSettings:
 
 def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
           settings: RerunSettings | None = None,
-          public_keys: PublicKeys | None = None) -> dict[str, Any]:
+          public_keys: PublicKeys | None = None,
+          lab_keys: PublicKeys | None = None) -> dict[str, Any]:
     """Re-run on (namespace, contract topic name, decoded message, log time ns) in log order.
 
     Args:
@@ -85,6 +90,8 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
         settings: decoding, extraction and controller settings.
         public_keys: the controller's public keys; only commands they verify count as the
             controller's (None: the first command for each wait).
+        lab_keys: the lab's public keys; only measurements they verify are applied (None:
+            every valid measurement).
 
     Returns:
         The per-press diff and audit (JSON-ready).
@@ -96,7 +103,8 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
         if namespace not in presses:
             fixed = s.mpc.spec.grain_size_limit_um - s.mpc.limit_um
             keeper = CorrectionKeeper(GrainCorrection(press_id_of(namespace)), None, s.mpc.spec,
-                                      s.mpc.risk, fixed)
+                                      s.mpc.risk, fixed,
+                                      MeasurementVerifier(lab_keys) if lab_keys else None)
             presses[namespace] = _Press(
                 Estimator(predictor, s.extraction),
                 Decider(WaitTimeMPC(predictor, s.mpc, correction=keeper.correction),
@@ -141,8 +149,13 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
                 p.decider.mpc.settings = replace(p.decider.mpc.settings, risk=risk)
                 p.keeper.risk = risk
         elif name == topics.PART_MEASUREMENTS.name:
-            with contextlib.suppress(MeasurementError):  # refused by the controller too
-                p.keeper.on_measurement(decode.measurement_from_msg(msg), log_ns)
+            try:
+                outcome = p.keeper.on_measurement(decode.measurement_from_msg(msg), log_ns)
+            except MeasurementError as error:  # refused by the controller too
+                p.measurements_refused.append(str(error))
+            else:
+                p.measurements_applied += int(outcome.changed)
+                p.measurements_refused += outcome.warnings
         elif name == topics.WAIT_TIME_CMD.name:
             command = decode.command_from_msg(msg)
             if p.audit.on_command(command):
@@ -194,6 +207,7 @@ def _diff(p: _Press) -> dict[str, Any]:
         "fields": {"compared": len(field_diff), "missing": missing[1],
                    "max_abs_diff": max(field_diff, default=0.0)},
         "frames_rejected": p.frames_rejected,
+        "measurements": {"applied": p.measurements_applied, "refused": p.measurements_refused},
         "identical": bool(decisions) and all(d["same"] for d in decisions)
         and not any(missing),
     }

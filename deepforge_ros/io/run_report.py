@@ -15,8 +15,9 @@ STROKE_START k event: event delivery, contour extraction, the MPC's solve and th
 delivery, all timed by one clock in one process.
 
 Learning from measured parts: the controller's correction (``deepforge/grain_correction``)
-in force at a part's first decision is the last one the recorder received before that
-decision's command (both timed by the recorder's clock); a part is measured when a
+in force at a part's first decision is the last one the controller stamped before that
+decision's command (both stamped by the controller's clock, so a recorder that matched the
+controller late does not change it); a part is measured when a
 ``quality/part_measurements`` message names it, and its residual is that of the correction
 that applied it.
 
@@ -144,7 +145,7 @@ class PressReport:
     counts: dict[str, int] = field(default_factory=dict)
     audit: CommandAudit = field(default_factory=CommandAudit)
     die_readings: list[tuple[int, float]] = field(default_factory=list)  # (stamp ns, C)
-    corrections: list[tuple[int, CorrectionStatus]] = field(default_factory=list)  # (log ns, )
+    corrections: list[tuple[int, CorrectionStatus]] = field(default_factory=list)  # log ns
     measurements_refused: int = 0  # recorded measurements that do not decode (malformed)
     measurements_unknown: int = 0  # recorded measurements of parts not in the run
 
@@ -230,14 +231,23 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
 
 
 def _assign_corrections(press: PressReport) -> None:
-    """Give every cycle the correction last received before its first decision."""
-    times = [t for t, _ in press.corrections]
+    """Give every cycle the correction last published before its first decision.
+
+    By the controller's own stamps (a correction's, a command's: the same clock), not by when
+    the recorder received them: a recorder that matches the controller late receives the
+    retained correction and the first commands together, in any order. A correction stamped 0
+    (published before the sim clock started) precedes everything; equal stamps keep the
+    recorded order.
+    """
+    ordered = sorted(press.corrections, key=lambda item: item[1].stamp_ns)  # stable
+    stamps = [status.stamp_ns for _, status in ordered]
     for cycle in press.cycles.values():
-        if not cycle.command_log_ns:
+        if not cycle.commands:
             continue
-        i = bisect.bisect_right(times, min(cycle.command_log_ns.values())) - 1
+        first = min(command.stamp_ns for command in cycle.commands.values())
+        i = bisect.bisect_right(stamps, first) - 1
         if i >= 0:
-            cycle.correction = press.corrections[i][1]
+            cycle.correction = ordered[i][1]
 
 
 def _assign_die_readings(press: PressReport) -> None:
