@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 from cryptography.exceptions import InvalidSignature
@@ -256,7 +257,24 @@ def split_paths(text: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- sign, verify
-class CommandSigner:
+class _Signer:
+    """A holder of one private key and its key id."""
+
+    def __init__(self, private_key: Ed25519PrivateKey) -> None:
+        self._key = private_key
+        self.key_id = key_id_of(private_key.public_key())
+
+    @classmethod
+    def from_file(cls, path: Path | str) -> Self:
+        """A signer with the private key of a PEM file (``load_private_key``).
+
+        Raises:
+            KeyFileError: as ``load_private_key``.
+        """
+        return cls(load_private_key(path))
+
+
+class CommandSigner(_Signer):
     """The controller's side: fills in key id, sequence number and signature.
 
     Args:
@@ -267,18 +285,8 @@ class CommandSigner:
 
     def __init__(self, private_key: Ed25519PrivateKey, first_sequence: int | None = None
                  ) -> None:
-        self._key = private_key
-        self.key_id = key_id_of(private_key.public_key())
+        super().__init__(private_key)
         self.sequence = time.time_ns() if first_sequence is None else int(first_sequence)
-
-    @classmethod
-    def from_file(cls, path: Path | str) -> CommandSigner:
-        """A signer with the private key of a PEM file (``load_private_key``).
-
-        Raises:
-            KeyFileError: as ``load_private_key``.
-        """
-        return cls(load_private_key(path))
 
     def sign(self, command: Command) -> Command:
         """``command`` with the next sequence number, this key's id and its signature."""
@@ -306,25 +314,12 @@ def _signature_problem(keys: PublicKeys, what: str, key_id: str, signature: byte
     return None
 
 
-class MeasurementSigner:
+class MeasurementSigner(_Signer):
     """The lab's side: fills in a measurement's key id and signature.
 
     No sequence number: a measurement names one part, and the controller applies at most one
     measurement per part (``GrainCorrection.apply``), so a replayed one changes nothing.
     """
-
-    def __init__(self, private_key: Ed25519PrivateKey) -> None:
-        self._key = private_key
-        self.key_id = key_id_of(private_key.public_key())
-
-    @classmethod
-    def from_file(cls, path: Path | str) -> MeasurementSigner:
-        """A signer with the private key of a PEM file (``load_private_key``).
-
-        Raises:
-            KeyFileError: as ``load_private_key``.
-        """
-        return cls(load_private_key(path))
 
     def sign(self, measurement: Measurement) -> Measurement:
         """``measurement`` with this key's id and its signature."""
