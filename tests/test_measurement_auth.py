@@ -5,6 +5,7 @@ attacked by a second participant (unsigned, signed with another key, changed aft
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import time
@@ -16,12 +17,12 @@ from typing import Any
 import numpy as np
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from deepforge_msgs.msg import PartMeasurement
+from deepforge_msgs.msg import MicrostructureField, PartMeasurement
 from rclpy.serialization import deserialize_message, serialize_message
 
 from deepforge_ros.control.correction import GrainCorrection, Measurement, all_nodes
 from deepforge_ros.graph import auth, topics
-from deepforge_ros.graph.data import Command
+from deepforge_ros.graph.data import Command, Event, Phase
 from deepforge_ros.graph.learning import CorrectionKeeper, SimulatedLab
 from deepforge_ros.launching import NodeGraph
 from deepforge_ros.nodes import convert
@@ -144,6 +145,69 @@ def test_the_keeper_with_lab_keys_applies_only_what_the_lab_signed(lab, tmp_path
     assert open_keeper.values()["measurement_keys"].startswith("none: unsigned")
 
 
+@pytest.mark.parametrize("forged_first", [False, True])
+def test_a_forged_prediction_makes_a_conflict_never_a_smaller_margin(
+        lab, tmp_path: Path, forged_first: bool) -> None:
+    """The residual's other half: y3 and WAIT_END 3 are unauthenticated. A second, different
+    y3 of a part (published before or after the genuine one) or a second WAIT_END 3 with
+    another wait makes the part a conflict: the genuine signed measurement is refused and the
+    correction does not move, instead of learning a bias the press does not have."""
+    path = tmp_path / "c.json"
+    keeper, _ = CorrectionKeeper.open(path, "press1", SPEC, 0.05, 2.0, verifier_for(lab))
+    grain = predicted_grain()
+    coarser = grain + 6.0  # the attacker's y3: the measured parts then look finer
+    order = [coarser, grain] if forged_first else [grain, coarser]
+    for event in wait_ends("wp-1"):
+        keeper.on_event(event)
+    first = keeper.on_fields(fields_of("wp-1", 3, order[0]))
+    assert first.changed and not first.warnings  # kept: nothing tells them apart yet
+    second = keeper.on_fields(fields_of("wp-1", 3, order[1]))
+    [warning] = second.warnings
+    assert warning.startswith("wp-1: a second final prediction differs from the first by up "
+                              "to 6 um: the part is not learned from")
+    assert "wp-1" not in keeper.correction.predictions
+    assert not keeper.on_fields(fields_of("wp-1", 3, grain)).changed  # stays a conflict
+    before = keeper.status(1)
+    outcome = keeper.on_measurement(lab.sign(lab_measurement("wp-1", grain, bias=3.0)))
+    assert not outcome.changed
+    assert outcome.warnings[0].startswith("measurement refused: wp-1: a second final "
+                                          "prediction differs")
+    assert keeper.status(1) == before and GrainCorrection.load(path).measurements == 0
+    # The same part delivered again (the soft sensor's history after a restart) is no conflict.
+    for event in wait_ends("wp-2"):
+        keeper.on_event(event)
+    keeper.on_fields(fields_of("wp-2", 3, grain))
+    again = keeper.on_fields(fields_of("wp-2", 3, grain))
+    assert not again.changed and not again.warnings and "wp-2" in keeper.correction.predictions
+    # A second WAIT_END 3 with another last wait is a conflict too.
+    late = keeper.on_event(Event(99, "wp-2", 3, Phase.WAIT_END, wait_time_s=60.0))
+    assert late.warnings and "a second WAIT_END 3 says 60 s, the first 20 s" in late.warnings[0]
+    assert "wp-2" not in keeper.correction.predictions
+
+
+def test_a_part_is_learned_from_once_and_ids_are_bounded(lab, tmp_path: Path) -> None:
+    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
+                                      verifier_for(lab))
+    grain = predicted_grain()
+    for event in wait_ends("wp-1"):
+        keeper.on_event(event)
+    keeper.on_fields(fields_of("wp-1", 3, grain))
+    signed = lab.sign(lab_measurement("wp-1", grain, bias=2.0))
+    assert keeper.on_measurement(signed).changed
+    # The prediction is spent: a republished y3 cannot bring the part back to be learned
+    # from again, however many measurements later.
+    assert "wp-1" not in keeper.correction.predictions
+    assert not keeper.on_fields(fields_of("wp-1", 3, grain + 1.0)).changed
+    keeper.correction.measured.clear()  # as if MEASURED_KEPT later parts had pushed it out
+    replay = keeper.on_measurement(signed)
+    assert not replay.changed and "no prediction of this part is kept" in replay.warnings[0]
+    # A huge workpiece id is refused in one short line, and /diagnostics repeats little.
+    huge = lab.sign(replace(lab_measurement("wp-1", grain), workpiece_id="w" * 1_000_000))
+    [warning] = keeper.on_measurement(huge).warnings
+    assert "workpiece id of 1000000 characters (at most 128)" in warning and len(warning) < 200
+    assert len(keeper.values()["correction_last_refused"]) < 400
+
+
 def test_the_simulated_lab_signs_what_it_releases(lab) -> None:
     simulated = SimulatedLab(1, 0, "simulated", SPEC, "press1", lab)
     [released] = simulated.part_finished("press1-000001", predicted_grain(), now_ns=42)
@@ -238,3 +302,39 @@ def test_a_second_participant_cannot_move_the_correction_only_the_signed_lab_can
     assert applied.last_residual_um == pytest.approx(1.5, abs=1e-6)
     assert GrainCorrection.load(path, NAMESPACE).measurements == 1
     assert np.isfinite(applied.margin_um)
+
+
+def test_a_second_publisher_of_predictions_cannot_steer_the_correction_either(
+        defended: tuple[NodeGraph, Probe, Path, Path]) -> None:
+    """The residual's other half across processes: an attacker participant re-publishes the
+    part's y3 a few um coarser after the soft sensor (here the probe) published it. The part
+    becomes a conflict with a WARN, and the lab's genuine signed measurement is refused."""
+    graph, probe, path, lab_key = defended
+    workpiece = f"{NAMESPACE}-test-000002"
+    grain = predicted_grain()
+    forge(probe, workpiece, grain)
+    probe.wait_for(topics.GRAIN_CORRECTION.name, lambda m: workpiece in m.detail, 30.0)
+    attacker = Probe(NAMESPACE, "attacker")
+    try:
+        attacker.publisher(topics.FIELDS, MicrostructureField)
+        attacker.wait_matched(topics.FIELDS.name, 1)
+        attacker.fields(convert.fields_to_msg(fields_of(workpiece, 3, grain + 6.0,
+                                                        time.time_ns())))
+        probe.wait_for(topics.DIAGNOSTICS.name, lambda a: any(
+            level(s) == WARN and f"{workpiece}: a second final prediction differs" in s.message
+            for s in a.status), 30.0)
+    finally:
+        attacker.close()
+    time.sleep(1.0)
+    count, saved = len(corrections(probe)), path.read_bytes()
+    genuine = auth.MeasurementSigner.from_file(lab_key).sign(
+        lab_measurement(workpiece, grain, bias=3.0))
+    probe.measurement(convert.measurement_to_msg(genuine, time.time_ns(), "lab"))
+    probe.wait_for(topics.DIAGNOSTICS.name, lambda a: any(
+        level(s) == WARN and f"measurement refused: {workpiece}: a second final prediction"
+        in s.message for s in a.status), 30.0)
+    time.sleep(0.5)
+    assert len(corrections(probe)) == count, "the refused measurement moved the correction"
+    assert "the part is not learned from" in graph.processes["mpc"].output()
+    assert GrainCorrection.from_json(json.loads(path.read_bytes())).measurements == (
+        GrainCorrection.from_json(json.loads(saved)).measurements)

@@ -73,6 +73,7 @@ FORMAT_VERSION = 1
 GRAIN_SIZE_RANGE_UM = (1.0, 1000.0)
 RISK_RANGE = (1.0e-4, 0.5)  # the chance constraint's risk: (0, 0.5], 1e-4 the smallest
 METHOD_MAX_CHARS = 200
+ID_MAX_CHARS = 128  # a workpiece or press id (the press names its parts in about 30)
 KEY_ID_MAX_CHARS = 64  # a signed measurement's key id (16 hex digits in use)
 SIGNATURE_MAX_BYTES = 64  # an Ed25519 signature
 PREDICTIONS_KEPT = 2000  # parts whose prediction is kept for a late measurement (~1.5 days)
@@ -121,6 +122,10 @@ class Measurement:
 
     def validated(self) -> Measurement:
         """This measurement, checked; raises ``MeasurementError`` naming the first problem."""
+        for what, text in (("workpiece id", self.workpiece_id), ("press id", self.press_id)):
+            if len(text) > ID_MAX_CHARS:
+                raise MeasurementError(f"measurement with a {what} of {len(text)} characters "
+                                       f"(at most {ID_MAX_CHARS}): {text[:40]!r}...")
         if not self.workpiece_id.strip():
             raise MeasurementError("measurement without a workpiece id")
         n = len(self.grain_size_um)
@@ -448,6 +453,10 @@ class GrainCorrection:
         if grain.shape != (layout.N_ROWS, layout.N_COLS) or not np.isfinite(grain).all():
             raise ValueError(f"{workpiece_id}: predicted grain size must be a finite "
                              f"({layout.N_ROWS}, {layout.N_COLS}) field, got {grain.shape}")
+        low, high = GRAIN_SIZE_RANGE_UM
+        if grain.min() < low or grain.max() > high:
+            raise ValueError(f"{workpiece_id}: predicted grain size {grain.min():.3g}.."
+                             f"{grain.max():.3g} um is outside [{low:g}, {high:g}] um")
         if not (math.isfinite(last_wait_s) and 0.0 <= last_wait_s <= 1.0e4):
             raise ValueError(f"{workpiece_id}: last wait {last_wait_s} s is not a time")
         if workpiece_id not in self.predictions:
@@ -515,6 +524,9 @@ class GrainCorrection:
         self.nu += 1.0
         self.measurements += 1
         self.measured.append(measurement.workpiece_id)
+        # Its prediction is spent: a part is learned from once, however long ago it was
+        # measured (``measured`` keeps only the last MEASURED_KEPT ids).
+        self.predictions.pop(measurement.workpiece_id, None)
         del self.measured[:-MEASURED_KEPT]
         update = Update(measurement.workpiece_id, r, measured_max, predicted_max, wait, nodes,
                         before, self.mean_um, self.slope_um, self.spread_um, self.measurements,

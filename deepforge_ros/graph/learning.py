@@ -16,6 +16,13 @@ arrived but that is not recorded yet is held until it is, and refused when the n
 fields come first. A measurement the publisher's history delivers again (the controller
 restarted) is recognized and ignored.
 
+Conflicts: a part has one final prediction and one last wait. A second y3 or ``WAIT_END 3`` of a
+part that differs from the first (another publisher on ``deepforge/fields`` or
+``press/events``: neither topic is authenticated) makes the part a conflict: its prediction is
+forgotten, its measurement will be refused, and the warning says so. A forged prediction can
+then only keep a part from being learned from, loudly, never move the correction: published
+after the genuine one it is a conflict, published before it the genuine one makes it one.
+
 Signed measurements (SECURITY.md): a keeper given a ``MeasurementVerifier`` applies only
 measurements signed by one of its lab keys and unchanged since; any other is refused with the
 reason and changes nothing. Without one, every valid measurement is applied (and the status
@@ -55,6 +62,9 @@ from deepforge_ros.graph.data import CorrectionStatus, Event, Fields, Phase, Sou
 from deepforge_ros.spec import PartSpec
 
 HELD_MAX = 8  # measurements waiting for their part's y3 (a lab faster than the soft sensor)
+CONFLICTS_KEPT = 200  # parts with conflicting predictions or last waits (their measurement
+# is refused while they are remembered; after that, no prediction of them is kept either)
+REFUSAL_MAX_CHARS = 300  # the last refusal as /diagnostics repeats it
 IN_PROGRESS_KEPT = 8  # parts whose y1/y2 arrived, y3 not yet
 STATE_DIR = "deepforge"  # below $ROS_HOME
 DEFAULT_LAB_METHOD = "simulated metallography (FE plant, all field-A nodes)"
@@ -123,6 +133,7 @@ class CorrectionKeeper:
         self.last_waits: dict[str, float] = {}  # applied wt_3 of recent parts
         self.final: dict[str, npt.NDArray[np.float64]] = {}  # y3 waiting for WAIT_END 3
         self.held: dict[str, tuple[Measurement, int | None]] = {}
+        self.conflicts: dict[str, str] = {}  # part -> why it is not learned from
         self.last_update: Update | None = correction.log[-1] if correction.log else None
         self.start_problem = ""  # the state file was refused at start
         self.save_problem = ""  # the latest save failed
@@ -153,8 +164,17 @@ class CorrectionKeeper:
         """A press event: ``WAIT_END 3`` gives the part's last wait as applied."""
         if event.phase != Phase.WAIT_END or event.stroke_index != layout.N_STROKES:
             return Outcome()
-        self.last_waits.pop(event.workpiece_id, None)
-        self.last_waits[event.workpiece_id] = float(event.wait_time_s)
+        workpiece, wait = event.workpiece_id, float(event.wait_time_s)
+        if workpiece in self.conflicts:
+            return Outcome()
+        kept = self.correction.predictions.get(workpiece)
+        first = self.last_waits.get(workpiece, kept[-1] if kept else None)
+        if first is not None or workpiece in self.correction.measured:
+            if first is not None and first != wait:
+                return self._conflict(workpiece, f"a second WAIT_END 3 says {wait:g} s, the "
+                                      f"first {first:g} s")
+            return Outcome()  # delivered again, or a part learned from already
+        self.last_waits[workpiece] = wait
         while len(self.last_waits) > IN_PROGRESS_KEPT:
             del self.last_waits[next(iter(self.last_waits))]
         return self._record(event.workpiece_id)
@@ -167,17 +187,50 @@ class CorrectionKeeper:
         if fields.source != Source.SOFT_SENSOR:
             return Outcome()
         workpiece = fields.workpiece_id
+        if fields.stroke_index < layout.N_STROKES:
+            self._in_progress(workpiece)
+            return self._refuse_held_except(workpiece) if fields.stroke_index == 1 else (
+                Outcome())
+        grain = np.asarray(fields.data[layout.GRAIN_SIZE], dtype=np.float64)
+        if workpiece in self.conflicts:
+            return Outcome()
+        kept = self.correction.predictions.get(workpiece)
+        first = (self.final.get(workpiece) if kept is None else
+                 np.asarray(kept[:-1]).reshape(layout.N_ROWS, layout.N_COLS))
+        if first is not None or workpiece in self.correction.measured:
+            if first is not None and not np.array_equal(first, grain):
+                change = float(np.abs(grain - first).max())
+                return self._conflict(workpiece, f"a second final prediction differs from the "
+                                      f"first by up to {change:.3g} um")
+            return Outcome()  # delivered again, or a part learned from already
+        self._in_progress(workpiece)
+        self.final[workpiece] = grain
+        while len(self.final) > IN_PROGRESS_KEPT:
+            del self.final[next(iter(self.final))]
+        return self._record(workpiece)
+
+    def _in_progress(self, workpiece: str) -> None:
+        """Mark a part as forged now: a measurement of it waits for its prediction."""
         self.in_progress.pop(workpiece, None)
         self.in_progress[workpiece] = None
         while len(self.in_progress) > IN_PROGRESS_KEPT:
             del self.in_progress[next(iter(self.in_progress))]
-        if fields.stroke_index < layout.N_STROKES:
-            return self._refuse_held_except(workpiece) if fields.stroke_index == 1 else (
-                Outcome())
-        self.final[workpiece] = np.asarray(fields.data[layout.GRAIN_SIZE], dtype=np.float64)
-        while len(self.final) > IN_PROGRESS_KEPT:
-            del self.final[next(iter(self.final))]
-        return self._record(workpiece)
+
+    def _conflict(self, workpiece: str, why: str) -> Outcome:
+        """Two different predictions or last waits of one part: it is not learned from."""
+        self.final.pop(workpiece, None)
+        self.last_waits.pop(workpiece, None)
+        self.in_progress.pop(workpiece, None)
+        forgotten = self.correction.predictions.pop(workpiece, None) is not None
+        self.conflicts[workpiece] = why
+        while len(self.conflicts) > CONFLICTS_KEPT:
+            del self.conflicts[next(iter(self.conflicts))]
+        outcome = Outcome(warnings=[f"{workpiece}: {why}: the part is not learned from (another "
+                                    "publisher on deepforge/fields or press/events?)"])
+        held = self.held.pop(workpiece, None)
+        if held is not None:
+            outcome.merge(self._refused(f"{workpiece}: {why}"))
+        return outcome.merge(self.save()) if forgotten else outcome
 
     def _record(self, workpiece: str) -> Outcome:
         """Record a part's prediction once its y3 and its applied last wait are known."""
@@ -215,6 +268,9 @@ class CorrectionKeeper:
             reason = self.verifier.verify(m)
             if reason is not None:
                 return self._refused(f"{workpiece}: {reason}")
+        if workpiece in self.conflicts:
+            return self._refused(f"{workpiece}: {self.conflicts[workpiece]}; the part is not "
+                                 "learned from")
         if self._redelivered(m):
             return Outcome(info=[f"{workpiece}: measurement applied already (delivered again), "
                                  "ignored"])
@@ -246,8 +302,9 @@ class CorrectionKeeper:
         return outcome.merge(self.save())
 
     def _refused(self, reason: str) -> Outcome:
-        self.last_refused = reason
-        return Outcome(warnings=[f"measurement refused: {reason}"])
+        self.last_refused = (reason if len(reason) <= REFUSAL_MAX_CHARS
+                             else reason[:REFUSAL_MAX_CHARS] + "...")
+        return Outcome(warnings=[f"measurement refused: {self.last_refused}"])
 
     def _refuse_held_except(self, workpiece: str) -> Outcome:
         """A new part's y1: measurements held for the parts before it will get no y3."""
