@@ -208,6 +208,16 @@ def test_a_part_is_learned_from_once_and_ids_are_bounded(lab, tmp_path: Path) ->
     assert len(keeper.values()["correction_last_refused"]) < 400
 
 
+def test_key_files_a_verifier_must_not_trust(tmp_path: Path) -> None:
+    private, public, key_id = auth.generate_key_pair(tmp_path / "keys", "lab")
+    assert list(auth.load_public_keys([public], allow_private=False)) == [key_id]
+    with pytest.raises(auth.KeyFileError, match="is a private key: give the verifier only"):
+        auth.load_public_keys([private], allow_private=False)
+    public.chmod(0o666)  # anyone may swap in a key of their own
+    with pytest.raises(auth.KeyFileError, match=r"writable by group or others .*chmod 644"):
+        auth.load_public_key(public)
+
+
 def test_the_simulated_lab_signs_what_it_releases(lab) -> None:
     simulated = SimulatedLab(1, 0, "simulated", SPEC, "press1", lab)
     [released] = simulated.part_finished("press1-000001", predicted_grain(), now_ns=42)
@@ -295,7 +305,8 @@ def test_a_second_participant_cannot_move_the_correction_only_the_signed_lab_can
                              "--key", str(lab_key), "--timeout", "60"], capture_output=True,
                             text=True, timeout=120, env=dict(os.environ), check=False)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert f"signed by key {genuine.key_id}" in result.stdout
+    # Signed for this press (the file names none): no other press trusting the key takes it.
+    assert f"signed by key {genuine.key_id} for press {NAMESPACE}" in result.stdout
     applied = probe.wait_for(topics.GRAIN_CORRECTION.name, lambda m: m.measurements == 1, 30.0)
     assert applied.last_workpiece_id == workpiece
     assert applied.measurements == start.measurements + 1

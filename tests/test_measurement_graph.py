@@ -398,7 +398,8 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
     summary = json.loads(result.stdout)
     bag = Path(summary["bag"])
     press = summary["presses"]["/press1"]
-    assert press["measurements"] == {"parts": 2, "malformed": 0, "unknown_parts": 0}
+    assert press["measurements"] == {"parts": 2, "malformed": 0, "unknown_parts": 0,
+                                     "unverified": 0}
     first, second = press["cycles"]
     assert first["correction"]["measurements"] == 0 and first["correction"]["risk"] == 0.05
     # The lab has no delay: part 1's measurement reaches the controller as part 2 starts (the
@@ -431,3 +432,6 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
     refused = json.loads(foreign.stdout)["presses"]["/press1"]["measurements"]
     assert refused["applied"] == 0 and len(refused["refused"]) == 2
     assert all("unknown key id" in r and other_id in r for r in refused["refused"])
+    text = deepforge("replay", str(bag), "--rerun", "--lab-public-key", str(other)).stdout
+    assert "measurements (verified with the lab's key): 0 applied to the correction, 2 " \
+        "refused" in text

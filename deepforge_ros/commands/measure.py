@@ -28,8 +28,10 @@ controller was matched or the delivery was not acknowledged within ``--timeout``
 
 ``--key LAB.key`` signs every measurement with the lab's Ed25519 private key (``deepforge keys
 generate DIR --name lab``); a controller started with ``measurement_public_keys`` (the lab's
-``.pub``) applies only measurements that verify with it. A key file that cannot be used is
-exit status 2, and nothing is published.
+``.pub``) applies only measurements that verify with it. A signed row without ``press_id`` is
+signed for the press of ``--namespace`` (``press1``), so that no other press trusting the same
+lab key applies it; give ``press_id`` in the file when the controller's ``press_id`` is not
+its namespace. A key file that cannot be used is exit status 2, and nothing is published.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from typing import Any
 
 from deepforge_ros.graph import topics
@@ -76,7 +79,8 @@ def _controller_matched(node: Any, topic: str, controller: str, namespace: str) 
 def _describe(measurement: Any) -> str:
     values = measurement.grain_size_um
     method = f", {measurement.method}" if measurement.method else ""
-    signed = f", signed by key {measurement.key_id}" if measurement.key_id else ", unsigned"
+    signed = (f", signed by key {measurement.key_id} for press "
+              f"{measurement.press_id or 'any'}" if measurement.key_id else ", unsigned")
     return (f"{measurement.workpiece_id}: {len(values)} position(s), {min(values):.2f}-"
             f"{max(values):.2f} um{method}{signed}")
 
@@ -89,14 +93,19 @@ def run(args: argparse.Namespace) -> int:
     """
     from deepforge_ros.control.correction import MeasurementError, read_measurements_csv
     from deepforge_ros.graph.auth import KeyFileError, MeasurementSigner
+    from deepforge_ros.graph.learning import press_id_of
 
     try:
         if not args.timeout > 0:
             raise MeasurementError(f"--timeout must be > 0, got {args.timeout:g}")
         measurements = read_measurements_csv(args.csv)
         if args.key:
+            # A signature binds the press: a row without press_id is signed for the press of
+            # --namespace, so the signed measurement is refused by every other press.
             signer = MeasurementSigner.from_file(args.key)
-            measurements = [signer.sign(m) for m in measurements]
+            press = press_id_of("/" + args.namespace.strip("/"))
+            measurements = [signer.sign(replace(m, press_id=m.press_id or press))
+                            for m in measurements]
     except (MeasurementError, KeyFileError) as error:
         print(f"deepforge measure: {error}", file=sys.stderr)
         return 2

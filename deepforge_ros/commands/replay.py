@@ -330,7 +330,8 @@ def rerun_decisions(reader: BagReader, args: argparse.Namespace) -> dict[str, An
     key_files = key_files_of("public_key", auth.RUN_PUBLIC_KEY_NAME)
     lab_files = key_files_of("lab_public_key", auth.LAB_PUBLIC_KEY_NAME)
     # KeyFileError is a ValueError: one line, exit 2.
-    keys, labs = auth.load_public_keys(key_files), auth.load_public_keys(lab_files)
+    keys = auth.load_public_keys(key_files)
+    labs = auth.load_public_keys(lab_files, allow_private=False)
     camera = camera_source(reader.summary, getattr(args, "camera_topic", None))
     sensor = SoftSensor.load(args.checkpoint or None)
     settings = RerunSettings(raw_scale=args.raw_scale, raw_offset=args.raw_offset)
@@ -415,8 +416,10 @@ def format_rerun(result: dict[str, Any]) -> str:
                          f"{d['recorded']} rerun {d['rerun']}{mark}")
         measured = press.get("measurements", {})
         if measured.get("applied") or measured.get("refused"):
-            lines.append(f"  measurements: {measured['applied']} applied to the correction, "
-                         f"{len(measured['refused'])} refused")
+            checked = ("verified with the lab's key" if result.get("lab_public_keys") else
+                       "NOT verified: no lab public key (--lab-public-key)")
+            lines.append(f"  measurements ({checked}): {measured['applied']} applied to the "
+                         f"correction, {len(measured['refused'])} refused")
             lines += [f"    {reason}" for reason in measured["refused"]]
         if "commands_audit" in press:
             lines += format_audit(press["commands_audit"])

@@ -253,11 +253,13 @@ def run(args: argparse.Namespace) -> int:
                for f in auth.split_paths(str(overrides["plant"]["command_public_keys"] or ""))]
     if run_key in trusted:
         (bag_dir / auth.RUN_PUBLIC_KEY_NAME).write_bytes(run_key.read_bytes())
-    if Path(str(overrides["mpc"]["measurement_public_keys"] or "")) == lab_public:
-        (bag_dir / auth.LAB_PUBLIC_KEY_NAME).write_bytes((logs / "keys" / lab_public.name)
-                                                        .read_bytes())
+    run_lab = logs / "keys" / lab_public.name
+    labs = [run_lab if Path(f) == lab_public else Path(f) for f in auth.split_paths(
+        str(overrides["mpc"]["measurement_public_keys"] or ""))]
+    if run_lab in labs:
+        (bag_dir / auth.LAB_PUBLIC_KEY_NAME).write_bytes(run_lab.read_bytes())
     presses = run_report.read_run(bag_messages(bag_dir), auth.load_public_keys(trusted) or None,
-                                  bag_decoder(bag_dir))
+                                  bag_decoder(bag_dir), auth.load_public_keys(labs) or None)
     summary = run_report.summarize(presses)
     summary.update(run_id=run_id, bag=str(bag_dir), wall_s=time.monotonic() - clock,
                    exit_codes=codes)

@@ -221,15 +221,31 @@ def load_private_key(path: Path | str) -> Ed25519PrivateKey:
     return key
 
 
-def load_public_key(path: Path | str) -> Ed25519PublicKey:
+def load_public_key(path: Path | str, allow_private: bool = True) -> Ed25519PublicKey:
     """An Ed25519 public key from a PEM file (a private key file gives its public key).
 
+    A file that its group or others may write is refused: whoever can write it decides which
+    key is trusted.
+
+    Args:
+        path: the PEM file.
+        allow_private: accept a private key file (its public key); False for a verifier that
+            must never hold the signer's private key (the controller and the lab's key).
+
     Raises:
-        KeyFileError: missing, unreadable, or not an Ed25519 key.
+        KeyFileError: missing, unreadable, writable by group or others, not an Ed25519 key, or
+            a private key where ``allow_private`` is False.
     """
     file = Path(path)
     data = _read(file, "public key file")
+    mode = file.stat().st_mode
+    if mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise KeyFileError(f"public key file {file} is writable by group or others (mode "
+                           f"{stat.S_IMODE(mode):04o}); run: chmod 644 {file}")
     if b"PRIVATE KEY" in data:
+        if not allow_private:
+            raise KeyFileError(f"{file} is a private key: give the verifier only the public "
+                               "key file (.pub); the private key stays with its signer")
         return load_private_key(file).public_key()
     try:
         key = serialization.load_pem_public_key(data)
@@ -241,12 +257,16 @@ def load_public_key(path: Path | str) -> Ed25519PublicKey:
     return key
 
 
-def load_public_keys(paths: Iterable[Path | str]) -> dict[str, Ed25519PublicKey]:
-    """Key id -> public key for each file of ``paths`` (empty entries are skipped)."""
+def load_public_keys(paths: Iterable[Path | str], allow_private: bool = True
+                     ) -> dict[str, Ed25519PublicKey]:
+    """Key id -> public key for each file of ``paths`` (empty entries are skipped).
+
+    Each file as ``load_public_key`` reads it.
+    """
     keys: dict[str, Ed25519PublicKey] = {}
     for path in paths:
         if str(path).strip():
-            key = load_public_key(Path(str(path).strip()))
+            key = load_public_key(Path(str(path).strip()), allow_private)
             keys[key_id_of(key)] = key
     return keys
 

@@ -40,7 +40,7 @@ from deepforge_ros.graph.auth import MeasurementVerifier, PublicKeys
 from deepforge_ros.graph.data import Command, Contour, Fields, Frame, Source
 from deepforge_ros.graph.decider import Decider
 from deepforge_ros.graph.estimator import Estimator, Predictor
-from deepforge_ros.graph.learning import CorrectionKeeper, press_id_of
+from deepforge_ros.graph.learning import CorrectionKeeper, Outcome, press_id_of
 from deepforge_ros.ir import ContourExtractionSettings
 from deepforge_ros.ir.image import ImageDecodeError, decode_temperature_image
 
@@ -60,8 +60,12 @@ class _Press:
     contours: dict[tuple[str, int], Contour] = field(default_factory=dict)
     fields: dict[tuple[str, int], Fields] = field(default_factory=dict)
     frames_rejected: int = 0
-    measurements_applied: int = 0
     measurements_refused: list[str] = field(default_factory=list)
+
+    def learn(self, outcome: Outcome) -> None:
+        """Keep the measurement refusals of one keeper call (whichever input caused them)."""
+        self.measurements_refused += [w for w in outcome.warnings
+                                      if w.startswith("measurement refused")]
 
 
 @dataclass(frozen=True)
@@ -119,7 +123,7 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
                 p.commands[(command.workpiece_id, command.stroke_index)] = command
         for item in fields:
             p.fields[(item.workpiece_id, item.stroke_index)] = item
-            p.keeper.on_fields(item)
+            p.learn(p.keeper.on_fields(item))
 
     for namespace, name, msg, log_ns in messages:
         p = press(namespace)
@@ -141,7 +145,7 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
             feed(p, contours, fields)
             for command in p.decider.on_event(event):
                 p.commands[(command.workpiece_id, command.stroke_index)] = command
-            p.keeper.on_event(event)
+            p.learn(p.keeper.on_event(event))
         elif name == topics.GRAIN_CORRECTION.name:  # the risk the controller planned at
             status = decode.correction_from_msg(msg)
             risk = None if status.risk == 0.0 else float(status.risk)
@@ -150,12 +154,9 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
                 p.keeper.risk = risk
         elif name == topics.PART_MEASUREMENTS.name:
             try:
-                outcome = p.keeper.on_measurement(decode.measurement_from_msg(msg), log_ns)
+                p.learn(p.keeper.on_measurement(decode.measurement_from_msg(msg), log_ns))
             except MeasurementError as error:  # refused by the controller too
-                p.measurements_refused.append(str(error))
-            else:
-                p.measurements_applied += int(outcome.changed)
-                p.measurements_refused += outcome.warnings
+                p.measurements_refused.append(f"measurement refused: {error}")
         elif name == topics.WAIT_TIME_CMD.name:
             command = decode.command_from_msg(msg)
             if p.audit.on_command(command):
@@ -207,7 +208,8 @@ def _diff(p: _Press) -> dict[str, Any]:
         "fields": {"compared": len(field_diff), "missing": missing[1],
                    "max_abs_diff": max(field_diff, default=0.0)},
         "frames_rejected": p.frames_rejected,
-        "measurements": {"applied": p.measurements_applied, "refused": p.measurements_refused},
+        "measurements": {"applied": p.keeper.correction.measurements,
+                         "refused": p.measurements_refused},
         "identical": bool(decisions) and all(d["same"] for d in decisions)
         and not any(missing),
     }

@@ -42,7 +42,7 @@ from deepforge_ros import layout
 from deepforge_ros.control.correction import MeasurementError
 from deepforge_ros.graph import decode, topics
 from deepforge_ros.graph.audit import CommandAudit, format_audit
-from deepforge_ros.graph.auth import PublicKeys
+from deepforge_ros.graph.auth import MeasurementVerifier, PublicKeys
 from deepforge_ros.graph.data import Command, CorrectionStatus, Event, Fields, Phase, Source
 from deepforge_ros.io.bag.decoding import MessageDecoder
 from deepforge_ros.spec import PartSpec, load_spec
@@ -148,11 +148,13 @@ class PressReport:
     corrections: list[tuple[int, CorrectionStatus]] = field(default_factory=list)  # log ns
     measurements_refused: int = 0  # recorded measurements that do not decode (malformed)
     measurements_unknown: int = 0  # recorded measurements of parts not in the run
+    measurements_unverified: int = 0  # not signed by a lab key the report was given
 
 
 def read_run(messages: Iterable[tuple[str, str, bytes, int]],
              public_keys: PublicKeys | None = None,
-             decoder: MessageDecoder | None = None) -> dict[str, PressReport]:
+             decoder: MessageDecoder | None = None,
+             lab_keys: PublicKeys | None = None) -> dict[str, PressReport]:
     """Group a run's messages (topic, type, cdr, log time ns) by press and cycle.
 
     Args:
@@ -162,8 +164,12 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
         decoder: decodes the recorded bytes; pass ``bag_decoder(bag)`` to read a bag by the
             definitions it recorded (bags of older message versions). Default: the installed
             definitions.
+        lab_keys: the lab's public keys: only measurements they verify give a part its
+            measured value (None: every valid one). The first such measurement of a part
+            counts, as the controller applies only the first.
     """
     decode_message = decoder or MessageDecoder()
+    verifier = MeasurementVerifier(lab_keys) if lab_keys else None
     presses: dict[str, PressReport] = {}
     spec = load_spec()
     for topic_name, type_name, cdr, log_ns in messages:
@@ -193,10 +199,15 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
             except MeasurementError:
                 press.measurements_refused += 1
                 continue
+            if verifier is not None and verifier.verify(measurement) is not None:
+                press.measurements_unverified += 1
+                continue
             measured = press.cycles.get(measurement.workpiece_id)  # a part of this run only
             if measured is None:
                 press.measurements_unknown += 1
                 continue
+            if measured.measured_max_grain_a_um is not None:
+                continue  # a second measurement of the part: the controller refused it
             inside = [v for r, c, v in zip(measurement.rows, measurement.cols,
                                            measurement.grain_size_um, strict=True)
                       if spec.mask[r, c]]
@@ -300,7 +311,8 @@ def summarize(presses: dict[str, PressReport], spec: PartSpec | None = None) -> 
             "commands_audit": audit,
             "measurements": {"parts": sum(c["measured"] for c in cycles),
                              "malformed": press.measurements_refused,
-                             "unknown_parts": press.measurements_unknown},
+                             "unknown_parts": press.measurements_unknown,
+                             "unverified": press.measurements_unverified},
         }
     return out
 

@@ -122,7 +122,7 @@ class MPCNode(DeepForgeNode):
         self.press_id = str(self.param("press_id")) or press_id_of(self.get_namespace())
         path = str(self.param("correction_file")) or default_correction_file(self.press_id)
         labs = auth.load_public_keys(auth.split_paths(str(self.param(
-            "measurement_public_keys"))))
+            "measurement_public_keys"))), allow_private=False)
         self.keeper, note = CorrectionKeeper.open(path, self.press_id, self.spec,
                                                   settings.risk, self._fixed_margin(settings),
                                                   auth.MeasurementVerifier(labs) if labs
