@@ -214,7 +214,7 @@ def test_key_files_a_verifier_must_not_trust(tmp_path: Path) -> None:
     with pytest.raises(auth.KeyFileError, match="is a private key: give the verifier only"):
         auth.load_public_keys([private], allow_private=False)
     public.chmod(0o666)  # anyone may swap in a key of their own
-    with pytest.raises(auth.KeyFileError, match=r"writable by group or others .*chmod 644"):
+    with pytest.raises(auth.KeyFileError, match=r"writable by anyone .*chmod 644"):
         auth.load_public_key(public)
 
 

@@ -224,8 +224,9 @@ def load_private_key(path: Path | str) -> Ed25519PrivateKey:
 def load_public_key(path: Path | str, allow_private: bool = True) -> Ed25519PublicKey:
     """An Ed25519 public key from a PEM file (a private key file gives its public key).
 
-    A file that its group or others may write is refused: whoever can write it decides which
-    key is trusted.
+    A file that anyone may write is refused: whoever can write it decides which key is
+    trusted (group-writable is let through: the default of user-private-group systems, umask
+    002, on a checked-out file).
 
     Args:
         path: the PEM file.
@@ -233,14 +234,14 @@ def load_public_key(path: Path | str, allow_private: bool = True) -> Ed25519Publ
             must never hold the signer's private key (the controller and the lab's key).
 
     Raises:
-        KeyFileError: missing, unreadable, writable by group or others, not an Ed25519 key, or
-            a private key where ``allow_private`` is False.
+        KeyFileError: missing, unreadable, writable by anyone, not an Ed25519 key, or a
+            private key where ``allow_private`` is False.
     """
     file = Path(path)
     data = _read(file, "public key file")
     mode = file.stat().st_mode
-    if mode & (stat.S_IWGRP | stat.S_IWOTH):
-        raise KeyFileError(f"public key file {file} is writable by group or others (mode "
+    if mode & stat.S_IWOTH:
+        raise KeyFileError(f"public key file {file} is writable by anyone (mode "
                            f"{stat.S_IMODE(mode):04o}); run: chmod 644 {file}")
     if b"PRIVATE KEY" in data:
         if not allow_private:
