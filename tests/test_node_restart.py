@@ -25,6 +25,7 @@ NODES = ("recorder", "mpc", "soft_sensor", "plant")
 
 
 RESTART_CYCLES = 12
+OUTPUT = {"mpc": topics.WAIT_TIME_CMD.name, "soft_sensor": topics.SURFACE_TEMPERATURE.name}
 
 
 def graph_for(root: Path, namespace: str, cycles: int) -> NodeGraph:
@@ -57,7 +58,20 @@ def test_a_killed_node_is_bridged_by_the_press_and_rejoins_after_restart(tmp_pat
         # The press goes on meanwhile; the node takes seconds to start (more on a loaded
         # machine). Cycles that begin once it is ready and matched are its to serve.
         assert graph.wait_for_output(victim, "ready", 60.0), graph.processes[victim].output()
-        time.sleep(1.0)
+        # Ready is not matched: the node serves a cycle once it receives its inputs (a
+        # restarted soft sensor that discovers the camera late misses a frame, and that cycle's
+        # decision 1 falls back, correctly). Its first output after the restart says its
+        # inputs arrive: cycles that begin after that are its to serve.
+        output = OUTPUT[victim]
+        with probe.cond:
+            before = len(probe.received[output])
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            with probe.cond:
+                if len(probe.received[output]) > before:
+                    break
+            time.sleep(0.05)
+        time.sleep(0.5)
         with probe.cond:
             begun = {m.workpiece_id for m in probe.received[topics.PRESS_EVENTS.name]
                      if m.phase == Phase.TRANSPORT_START}
