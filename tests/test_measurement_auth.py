@@ -208,6 +208,19 @@ def test_a_part_is_learned_from_once_and_ids_are_bounded(lab, tmp_path: Path) ->
     assert len(keeper.values()["correction_last_refused"]) < 400
 
 
+def test_measure_refuses_a_far_future_measurement_time_in_one_line(tmp_path: Path) -> None:
+    csv = tmp_path / "lab.csv"
+    csv.write_text("workpiece_id,row,col,grain_size_um,measured_at\n"
+                   "press1-000001,10,3,33.0,1e12\n")  # Unix seconds: the year 33658
+    private, _, _ = auth.generate_key_pair(tmp_path / "keys", "lab")
+    result = subprocess.run([str(DEEPFORGE), "measure", str(csv), "--key", str(private),
+                             "--timeout", "1"], capture_output=True, text=True, timeout=60,
+                            env=dict(os.environ), check=False)
+    assert result.returncode == 2 and result.stdout == ""
+    [line] = result.stderr.splitlines()
+    assert "measured_at_ns 1000000000000000000000 is not a time" in line
+
+
 def test_key_files_a_verifier_must_not_trust(tmp_path: Path) -> None:
     private, public, key_id = auth.generate_key_pair(tmp_path / "keys", "lab")
     assert list(auth.load_public_keys([public], allow_private=False)) == [key_id]

@@ -147,8 +147,9 @@ class Measurement:
         if len(self.method) > METHOD_MAX_CHARS:
             raise MeasurementError(f"{self.workpiece_id}: method longer than "
                                    f"{METHOD_MAX_CHARS} characters")
-        if self.measured_at_ns < 0:
-            raise MeasurementError(f"{self.workpiece_id}: measured_at_ns is negative")
+        if not 0 <= self.measured_at_ns < 2**63:
+            raise MeasurementError(f"{self.workpiece_id}: measured_at_ns {self.measured_at_ns} "
+                                   "is not a time (0 to 2^63 - 1 ns since 1970)")
         if len(self.key_id) > KEY_ID_MAX_CHARS or len(self.signature) > SIGNATURE_MAX_BYTES:
             raise MeasurementError(f"{self.workpiece_id}: key id or signature too long (at "
                                    f"most {KEY_ID_MAX_CHARS} characters, "
