@@ -50,6 +50,7 @@ atomically (``save``/``load``), so a restarted controller goes on where it stopp
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import os
@@ -290,6 +291,13 @@ class Update:
     method: str = ""
 
 
+def predictive_scales(x: npt.NDArray[np.float64], cov: npt.NDArray[np.float64],
+                      scale2_um2: float) -> npt.NDArray[np.float64]:
+    """The predictive scales s sqrt(1 + x'Vx) of a residual with features x (..., 2)."""
+    quad = np.einsum("...i,ij,...j->...", x, cov, x)
+    return np.asarray(np.sqrt(scale2_um2 * (1.0 + quad)))
+
+
 @dataclass(frozen=True)
 class MarginLaw:
     """The correction's predictive law at one risk, frozen for one decision.
@@ -307,9 +315,12 @@ class MarginLaw:
 
     def scales_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The predictive scales s sqrt(1 + x'Vx) at last waits (any shape)."""
-        x = features(last_wait_s)
-        quad = np.einsum("...i,ij,...j->...", x, np.asarray(self.cov), x)
-        return np.asarray(np.sqrt(self.scale2_um2 * (1.0 + quad)))
+        return predictive_scales(features(last_wait_s), np.asarray(self.cov), self.scale2_um2)
+
+    @functools.cached_property
+    def spread_um(self) -> float:
+        """The predictive scale at the reference last wait ``W_REF_S`` (um)."""
+        return float(self.scales_um(W_REF_S))
 
     def bias_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The expected residual x'm at last waits (any shape)."""
@@ -321,8 +332,7 @@ class MarginLaw:
 
     def fallback_margins_um(self, last_wait_s: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The bias at each last wait plus the quantile of the scale at ``W_REF_S``."""
-        return (self.bias_um(last_wait_s)
-                + self.quantile * float(self.scales_um(W_REF_S)))
+        return self.bias_um(last_wait_s) + self.quantile * self.spread_um
 
 
 @dataclass
@@ -387,9 +397,7 @@ class GrainCorrection:
 
     def _scales(self, x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """The predictive scales s sqrt(1 + x'Vx) of features x (..., 2)."""
-        cov = np.linalg.inv(np.asarray(self.precision))
-        quad = np.einsum("...i,ij,...j->...", x, cov, x)
-        return np.sqrt(self.scale2_um2 * (1.0 + quad))
+        return predictive_scales(x, np.linalg.inv(np.asarray(self.precision)), self.scale2_um2)
 
     @property
     def spread_um(self) -> float:

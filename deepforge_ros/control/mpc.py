@@ -62,7 +62,6 @@ from deepforge_ros import layout
 from deepforge_ros.control.correction import (
     ALARM_RISK_FACTOR,
     RISK_RANGE,
-    W_REF_S,
     GrainCorrection,
     MarginLaw,
 )
@@ -452,8 +451,7 @@ class WaitTimeMPC:
         safe = largest <= self._limits(waits)
         reference = self.settings.spec.grain_size_limit_um - self._law.fallback_margins_um(last)
         over = np.count_nonzero(grain > reference[:, None], axis=1)
-        spread = float(self._law.scales_um(W_REF_S))
-        excess = np.maximum(largest - reference, 0.0) / (10.0 * spread)
+        excess = np.maximum(largest - reference, 0.0) / (10.0 * self._law.spread_um)
         return np.where(safe, 0.0, np.maximum(over, 1) + excess)
 
     def _reason(self, plan: Plan) -> str:

@@ -145,7 +145,7 @@ class PressReport:
     counts: dict[str, int] = field(default_factory=dict)
     audit: CommandAudit = field(default_factory=CommandAudit)
     die_readings: list[tuple[int, float]] = field(default_factory=list)  # (stamp ns, C)
-    corrections: list[tuple[int, CorrectionStatus]] = field(default_factory=list)  # log ns
+    corrections: list[CorrectionStatus] = field(default_factory=list)  # as recorded
     measurements_refused: int = 0  # recorded measurements that do not decode (malformed)
     measurements_unknown: int = 0  # recorded measurements of parts not in the run
     measurements_unverified: int = 0  # not signed by a lab key the report was given
@@ -189,7 +189,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
         msg = decode_message(type_name, cdr)
         if name == topics.GRAIN_CORRECTION.name:
             status = decode.correction_from_msg(msg)
-            press.corrections.append((log_ns, status))
+            press.corrections.append(status)
             applied = press.cycles.get(status.last_workpiece_id)  # a part of this run only
             if applied is not None and math.isfinite(status.last_residual_um):
                 applied.measurement_residual_um = status.last_residual_um
@@ -250,15 +250,15 @@ def _assign_corrections(press: PressReport) -> None:
     (published before the sim clock started) precedes everything; equal stamps keep the
     recorded order.
     """
-    ordered = sorted(press.corrections, key=lambda item: item[1].stamp_ns)  # stable
-    stamps = [status.stamp_ns for _, status in ordered]
+    ordered = sorted(press.corrections, key=lambda status: status.stamp_ns)  # stable
+    stamps = [status.stamp_ns for status in ordered]
     for cycle in press.cycles.values():
         if not cycle.commands:
             continue
         first = min(command.stamp_ns for command in cycle.commands.values())
         i = bisect.bisect_right(stamps, first) - 1
         if i >= 0:
-            cycle.correction = ordered[i][1]
+            cycle.correction = ordered[i]
 
 
 def _assign_die_readings(press: PressReport) -> None:
