@@ -248,16 +248,22 @@ def run(args: argparse.Namespace) -> int:
         return 1
     logs = bag_dir / "logs"
     log_dir.rename(logs)
-    run_key = logs / "keys" / public_key.name  # moved with the logs
-    trusted = [run_key if Path(f) == public_key else Path(f)
-               for f in auth.split_paths(str(overrides["plant"]["command_public_keys"] or ""))]
-    if run_key in trusted:
-        (bag_dir / auth.RUN_PUBLIC_KEY_NAME).write_bytes(run_key.read_bytes())
-    run_lab = logs / "keys" / lab_public.name
-    labs = [run_lab if Path(f) == lab_public else Path(f) for f in auth.split_paths(
-        str(overrides["mpc"]["measurement_public_keys"] or ""))]
-    if run_lab in labs:
-        (bag_dir / auth.LAB_PUBLIC_KEY_NAME).write_bytes(run_lab.read_bytes())
+
+    def trusted_keys(node: str, param: str, generated: Path, beside_bag: str) -> list[Path]:
+        """The public key files a node trusted (the run's own as moved with the logs).
+
+        The run's own is also left beside the bag as ``beside_bag``, for the report and
+        ``replay --rerun``.
+        """
+        moved = logs / "keys" / generated.name
+        files = [moved if Path(f) == generated else Path(f)
+                 for f in auth.split_paths(str(overrides[node][param] or ""))]
+        if moved in files:
+            (bag_dir / beside_bag).write_bytes(moved.read_bytes())
+        return files
+
+    trusted = trusted_keys("plant", "command_public_keys", public_key, auth.RUN_PUBLIC_KEY_NAME)
+    labs = trusted_keys("mpc", "measurement_public_keys", lab_public, auth.LAB_PUBLIC_KEY_NAME)
     presses = run_report.read_run(bag_messages(bag_dir), auth.load_public_keys(trusted) or None,
                                   bag_decoder(bag_dir), auth.load_public_keys(labs) or None)
     summary = run_report.summarize(presses)
