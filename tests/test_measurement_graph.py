@@ -391,9 +391,14 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
 
     bad = deepforge("run", "--risk", "0.7", "--bags", str(tmp_path))
     assert bad.returncode == 2 and "--risk" in bad.stderr and "0.7" in bad.stderr
+    # A lab delay of one part: every measurement reaches the controller after the decisions it
+    # could change, so the re-run below is exact. (With no delay, a measurement can reach the
+    # controller between two decisions of the next part, and a recorder that matched the
+    # soft sensor late holds its fields with later log times than the controller saw them:
+    # the re-run cannot place the measurement exactly, and said so in 1 of 4 CI runs.)
     result = deepforge("run", "--mode", "lockstep", "--cycles", "2", "--measure-every", "1",
-                       "--press", "grain-growth-2x", "--risk", "0.05", "--no-plot", "--json",
-                       "--bags", str(tmp_path))
+                       "--lab-delay", "1", "--press", "grain-growth-2x", "--risk", "0.05",
+                       "--no-plot", "--json", "--bags", str(tmp_path))
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     summary = json.loads(result.stdout)
     bag = Path(summary["bag"])
@@ -402,9 +407,9 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
                                      "unverified": 0}
     first, second = press["cycles"]
     assert first["correction"]["measurements"] == 0 and first["correction"]["risk"] == 0.05
-    # The lab has no delay: part 1's measurement reaches the controller as part 2 starts (the
-    # report matches the correction to the part's first decision by the recorder's clock).
-    assert second["correction"]["measurements"] in (0, 1)
+    # Part 1's measurement is released as part 2 ends: at part 2's first decision the
+    # correction has none (the report matches the correction to it by the controller's stamps).
+    assert second["correction"]["measurements"] == 0
     for cycle in (first, second):
         assert cycle["measured"]
         assert cycle["measured_max_grain_a_um"] == pytest.approx(cycle["true_max_grain_a_um"],

@@ -18,7 +18,11 @@ foreign command.
 Measured parts: the recorded ``quality/part_measurements`` update the controller's correction
 as they did in the run (``graph.learning.CorrectionKeeper``, in memory), from the prior: a run
 of ``deepforge run`` starts from its own, empty state. The controller's risk is the one its
-recorded ``deepforge/grain_correction`` states (0: the fixed margin), from then on. Given the
+recorded ``deepforge/grain_correction`` states (0: the fixed margin), from then on. A
+measurement is applied where its log time puts it: one that reached the controller between two
+decisions of a part, in a bag whose recorder matched the soft sensor or the lab late (their
+messages then carry later log times than the controller saw them), can land on the other side
+of a decision, and the diff then shows that decision as different. Given the
 lab's public keys, only measurements they verify are applied, as a controller with
 ``measurement_public_keys`` applied only those; the diff counts the applied measurements and
 lists the refused with their reasons.
