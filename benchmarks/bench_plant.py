@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -26,6 +27,18 @@ PAPER_S_PER_STROKE = 20.0  # Abaqus/Standard + MATLAB, i9-10900K (paper)
 
 
 def time_cycles(n: int, refine: int) -> dict[str, Any]:
+    """Median time of ``n`` cycles, this process pinned to one core (restored afterwards)."""
+    cores = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cores)})
+    try:
+        out = _time_cycles(n, refine)
+    finally:
+        os.sched_setaffinity(0, cores)
+    out["pinned_to_one_core"] = True
+    return out
+
+
+def _time_cycles(n: int, refine: int) -> dict[str, Any]:
     plant = Plant(PlantSettings(refine=refine))
     strategies = sample_strategies(n, seed=12345)
     plant.simulate(strategies[0])  # warm-up: caches, first assembly

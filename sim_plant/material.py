@@ -8,6 +8,7 @@ temperature in K). A user swaps in their own calibration by building another ``M
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -56,20 +57,17 @@ class FlowStressLaw:
 
     def zener_hollomon(self, strain_rate: FloatArray, temperature_k: FloatArray) -> FloatArray:
         """Z = eps_dot exp(Q_def / (R T)) in 1/s (the peak stress's Z)."""
-        exponent = self.q_def_j_per_mol / (GAS_CONSTANT_J_PER_MOL_K * temperature_k)
-        return strain_rate * np.exp(exponent)
+        return strain_rate * self._arrhenius(self.q_def_j_per_mol, temperature_k)
 
     def peak_strain_zener_hollomon(
         self, strain_rate: FloatArray, temperature_k: FloatArray
     ) -> FloatArray:
         """Z_p = eps_dot exp(Q_p / (R T)) in 1/s, the Z of the peak-strain law."""
-        exponent = self.q_peak_strain_j_per_mol / (GAS_CONSTANT_J_PER_MOL_K * temperature_k)
-        return strain_rate * np.exp(exponent)
+        return strain_rate * self._arrhenius(self.q_peak_strain_j_per_mol, temperature_k)
 
     def peak_stress_mpa(self, strain_rate: FloatArray, temperature_k: FloatArray) -> FloatArray:
         """sigma_p = (1/alpha) asinh((Z/A)^(1/n)) in MPa."""
-        z = self.zener_hollomon(strain_rate, temperature_k)
-        return np.arcsinh((z / self.a_f_per_s) ** (1.0 / self.n_f)) / self.alpha_per_mpa
+        return self._peak_stress_of_z(self.zener_hollomon(strain_rate, temperature_k))
 
     def peak_strain(
         self, strain_rate: FloatArray, temperature_k: FloatArray, grain_size_um: FloatArray
@@ -86,16 +84,44 @@ class FlowStressLaw:
         grain_size_um: FloatArray,
     ) -> FloatArray:
         """sigma(eps): the tangent-corrected Voce transient below eps_p, sigma_p beyond."""
-        sigma_p = self.peak_stress_mpa(strain_rate, temperature_k)
-        eps_p = self.peak_strain(strain_rate, temperature_k, grain_size_um)
-        ratio = np.minimum(strain / eps_p, 1.0)  # the transient ends at 1 (g(1) = 0)
+        return self.at_state(strain, temperature_k, grain_size_um)(strain_rate)
+
+    def at_state(
+        self, strain: FloatArray, temperature_k: FloatArray, grain_size_um: FloatArray
+    ) -> Callable[[FloatArray], FloatArray]:
+        """The flow stress (MPa) of one material state as a function of the strain rate alone.
+
+        The FE solver evaluates the law many times per increment at a fixed strain,
+        temperature and grain size (Newton iterations, line search, the rate-sensitivity
+        difference): the Arrhenius factors and the grain-size term are computed once here.
+        The result is bit-identical to ``flow_stress_mpa`` with the same arguments.
+        """
+        arrhenius = self._arrhenius(self.q_def_j_per_mol, temperature_k)
+        arrhenius_p = self._arrhenius(self.q_peak_strain_j_per_mol, temperature_k)
+        grain_term = self.a_p * np.sqrt(grain_size_um)
         k = self.hardening_rate
         tail = np.exp(-k)
 
         def g(r: FloatArray | float) -> FloatArray:
             return np.asarray(np.exp(-k * r) - tail - k * tail * (1.0 - r))
 
-        return sigma_p * (1.0 - self.hardening_drop * g(ratio) / g(0.0))
+        g0 = g(0.0)
+
+        def flow(strain_rate: FloatArray) -> FloatArray:
+            sigma_p = self._peak_stress_of_z(strain_rate * arrhenius)
+            eps_p = grain_term * (strain_rate * arrhenius_p) ** 0.15
+            ratio = np.minimum(strain / eps_p, 1.0)  # the transient ends at 1 (g(1) = 0)
+            return np.asarray(sigma_p * (1.0 - self.hardening_drop * g(ratio) / g0))
+
+        return flow
+
+    def _peak_stress_of_z(self, z: FloatArray) -> FloatArray:
+        return np.asarray(np.arcsinh((z / self.a_f_per_s) ** (1.0 / self.n_f))
+                          / self.alpha_per_mpa)
+
+    @staticmethod
+    def _arrhenius(q_j_per_mol: float, temperature_k: FloatArray) -> FloatArray:
+        return np.asarray(np.exp(q_j_per_mol / (GAS_CONSTANT_J_PER_MOL_K * temperature_k)))
 
 
 @dataclass(frozen=True)

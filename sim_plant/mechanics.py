@@ -290,9 +290,7 @@ _Kinematics = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
 class _Inputs:
     """Material state and numerical scales of one increment."""
 
-    strain: FloatArray
-    temp_k: FloatArray
-    grain: FloatArray
+    flow_mpa: Callable[[FloatArray], FloatArray]  # strain rate -> flow stress at this state
     rate_cutoff: float
     penalty: float
     slip_v0: float
@@ -367,7 +365,7 @@ class StrokeSolver:
         if self.settings.volumetric not in ("mean", "centroid"):
             raise ValueError("settings.volumetric must be 'mean' or 'centroid'")
         mesh = self.mesh
-        self._flow: FlowStressFn = self.flow_stress_mpa or self.material.flow.flow_stress_mpa
+        self._flow_law: FlowStressFn | None = self.flow_stress_mpa
         self._m = float(self.material.friction_factor if self.friction_factor is None
                         else self.friction_factor)
         if not 0.0 <= self._m <= 1.0:
@@ -472,8 +470,16 @@ class StrokeSolver:
         return _Friction(rdofs=2 * edges, dsurf=dsurf, k_shear_pa=k_shear)
 
     # ---------------------------------------------------------------------------- physics
+    def _flow_at(self, strain: FloatArray, temp_k: FloatArray, grain: FloatArray
+                 ) -> Callable[[FloatArray], FloatArray]:
+        """The flow law at this increment's material state, as a function of the rate only."""
+        law = self._flow_law
+        if law is None:
+            return self.material.flow.at_state(strain, temp_k, grain)
+        return lambda rate: law(strain, rate, temp_k, grain)
+
     def _flow_pa(self, rate: FloatArray, inputs: _Inputs) -> FloatArray:
-        out = self._flow(inputs.strain, rate, inputs.temp_k, inputs.grain)
+        out = inputs.flow_mpa(rate)
         return np.broadcast_to(np.asarray(out, dtype=np.float64) * _MPA, rate.shape)
 
     def _strain_rate(self, v: FloatArray, geo: _Geometry
@@ -714,10 +720,11 @@ class StrokeSolver:
 
         rate_nominal = die_speed_m_s / die_top_z_m
         inputs = _Inputs(
-            strain=np.broadcast_to(np.asarray(strain_gp, dtype=np.float64), shape),
-            temp_k=np.broadcast_to(np.asarray(temperature_gp_c, dtype=np.float64), shape)
-            + KELVIN_OFFSET,
-            grain=np.broadcast_to(np.asarray(grain_gp_um, dtype=np.float64), shape),
+            flow_mpa=self._flow_at(
+                np.broadcast_to(np.asarray(strain_gp, dtype=np.float64), shape),
+                np.broadcast_to(np.asarray(temperature_gp_c, dtype=np.float64), shape)
+                + KELVIN_OFFSET,
+                np.broadcast_to(np.asarray(grain_gp_um, dtype=np.float64), shape)),
             rate_cutoff=rate_nominal * s.rate_cutoff_ratio,
             penalty=0.0,
             slip_v0=s.slip_velocity_ratio * die_speed_m_s,
