@@ -33,7 +33,7 @@ from deepforge_ros.control.correction import (
 )
 from deepforge_ros.graph import topics
 from deepforge_ros.graph.data import CorrectionStatus, Event, Fields, Phase, Source
-from deepforge_ros.graph.learning import CorrectionKeeper, SimulatedLab, press_id_of
+from deepforge_ros.graph.learning import HELD_MAX, CorrectionKeeper, SimulatedLab, press_id_of
 from deepforge_ros.launching import NodeGraph
 from deepforge_ros.nodes import convert
 from deepforge_ros.spec import load_spec
@@ -180,18 +180,35 @@ def test_a_measurement_faster_than_the_prediction_is_held_until_it_comes(tmp_pat
     assert not keeper.on_event(quench).changed
     done = [keeper.on_event(e) for e in wait_ends("wp-1")][-1]
     assert done.changed and keeper.correction.measurements == 1
-    # a held measurement whose part ends without y3 is refused when the next part begins
+    # another part's fields do not drop a held measurement (anyone can publish fields): it is
+    # applied when its part's y3 and last wait come, and the status says it is waiting
     keeper.on_fields(fields_of("wp-2", 2, grain))
     keeper.on_measurement(lab_measurement("wp-2", grain))
-    refused = keeper.on_fields(fields_of("wp-3", 1, grain))
-    assert refused.warnings == ["measurement refused: wp-2: the part ended without the soft "
-                                "sensor's final prediction"]
+    for other in ("wp-3", "wp-4"):
+        assert not keeper.on_fields(fields_of(other, 1, grain)).warnings
+    assert "1 measurement(s) held for their part's final prediction: wp-2" in (
+        keeper.status(5).detail)
+    assert keeper.values()["correction_measurements_held"] == 1
+    keeper.on_fields(fields_of("wp-2", 3, grain))
+    assert [keeper.on_event(e) for e in wait_ends("wp-2")][-1].changed
+    assert keeper.correction.measurements == 2 and not keeper.held
+    assert "held" not in keeper.status(6).detail
+    # at most HELD_MAX wait: one more refuses the oldest
+    waiting = [f"wp-h{i}" for i in range(HELD_MAX + 1)]
+    outcomes = []
+    for part in waiting:
+        keeper.on_fields(fields_of(part, 2, grain))
+        outcomes.append(keeper.on_measurement(lab_measurement(part, grain)))
+    assert all(not o.warnings for o in outcomes[:-1])
+    assert outcomes[-1].warnings == ["measurement refused: wp-h0: no final prediction of this "
+                                     "part arrived while its measurement was held"]
+    assert list(keeper.held) == waiting[1:]
     # an unknown part is refused at once, and the ground truth's fields are no prediction
     keeper.on_fields(Fields(1, "wp-9", 3, Source.GROUND_TRUTH, "fe-plant",
                             fields_of("wp-9", 3, grain).data))
     unknown = keeper.on_measurement(lab_measurement("wp-9", grain))
     assert unknown.warnings and "no prediction of this part is kept" in unknown.warnings[0]
-    assert keeper.correction.measurements == 1 and "wp-9" not in keeper.correction.predictions
+    assert keeper.correction.measurements == 2 and "wp-9" not in keeper.correction.predictions
 
 
 def test_a_failed_save_warns_and_keeps_the_state_in_memory(tmp_path: Path) -> None:

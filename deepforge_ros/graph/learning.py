@@ -12,8 +12,10 @@ in memory.
 The y3 and the press's ``WAIT_END 3`` travel on different topics: the prediction is recorded
 when both are there. Measurements travel on their own topic too, so one may overtake the
 prediction of its part (a lab without delay): a measurement of a part whose y1 or y2 has
-arrived but that is not recorded yet is held until it is, and refused when the next part's
-fields come first. A measurement the publisher's history delivers again (the controller
+arrived but that is not recorded yet is held until it is. At most ``HELD_MAX`` are held; one
+more refuses the oldest. Nothing else drops a held measurement: another part's fields (which
+anyone on the domain can publish) do not, so forged fields cannot suppress a signed
+measurement. A measurement the publisher's history delivers again (the controller
 restarted) is recognized and ignored.
 
 Conflicts: a part has one final prediction and one last wait. A second y3 or ``WAIT_END 3`` of a
@@ -182,15 +184,15 @@ class CorrectionKeeper:
     def on_fields(self, fields: Fields) -> Outcome:
         """The soft sensor's fields: its y3 of a part is kept for the part's measurement.
 
-        Fields of the ground truth are ignored; y1 and y2 mark the part as in progress.
+        Fields of the ground truth are ignored; y1 and y2 mark the part as in progress (a
+        measurement of it is held for its y3, not refused).
         """
         if fields.source != Source.SOFT_SENSOR:
             return Outcome()
         workpiece = fields.workpiece_id
         if fields.stroke_index < layout.N_STROKES:
             self._in_progress(workpiece)
-            return self._refuse_held_except(workpiece) if fields.stroke_index == 1 else (
-                Outcome())
+            return Outcome()
         grain = np.asarray(fields.data[layout.GRAIN_SIZE], dtype=np.float64)
         if workpiece in self.conflicts:
             return Outcome()
@@ -306,15 +308,6 @@ class CorrectionKeeper:
                              else reason[:REFUSAL_MAX_CHARS] + "...")
         return Outcome(warnings=[f"measurement refused: {self.last_refused}"])
 
-    def _refuse_held_except(self, workpiece: str) -> Outcome:
-        """A new part's y1: measurements held for the parts before it will get no y3."""
-        outcome = Outcome()
-        for other in [w for w in self.held if w != workpiece]:
-            del self.held[other]
-            outcome.merge(self._refused(f"{other}: the part ended without the soft sensor's "
-                                        "final prediction"))
-        return outcome
-
     def _redelivered(self, m: Measurement) -> bool:
         """An applied measurement delivered again (same part, method and largest value in A)."""
         if m.workpiece_id not in self.correction.measured:
@@ -365,7 +358,9 @@ class CorrectionKeeper:
         """The correction as ``deepforge/grain_correction`` carries it."""
         c = self.correction
         last = self.last_update
-        detail = "; ".join(p for p in (self.detail, self.problem) if p)
+        held = (f"{len(self.held)} measurement(s) held for their part's final prediction: "
+                + ", ".join(self.held) if self.held else "")
+        detail = "; ".join(p for p in (self.detail, held, self.problem) if p)
         return CorrectionStatus(stamp_ns, c.press_id, float(c.mean_um), float(c.slope_um),
                                 float(c.spread_um),
                                 0.0 if self.risk is None else float(self.risk),
@@ -384,6 +379,7 @@ class CorrectionKeeper:
                 "correction_parts_recorded": c.parts_recorded,
                 "correction_file": "" if self.path is None else str(self.path),
                 "correction_last_refused": self.last_refused,
+                "correction_measurements_held": len(self.held),
                 "measurement_keys": self.trusted_labs()}
 
     def trusted_labs(self) -> str:
