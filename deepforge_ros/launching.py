@@ -150,6 +150,41 @@ class NodeGraph:
             time.sleep(0.05)
         return False
 
+    def wait_for_recording(self, names: Iterable[str], timeout: float,
+                           recorder: str = "recorder") -> list[str]:
+        """Wait up to ``timeout`` s until the recorder is matched to a publisher of each topic.
+
+        ``names`` are contract names (resolved in the graph's namespace). Returns the topics
+        still unmatched (empty: all matched), at once when a node of the graph has exited.
+        It reads the recorder's own lines
+        (``graph.topics.recorder_matched_line``), so it sees what the recorder's DDS
+        endpoints see, not what another participant's graph view says.
+        """
+        from deepforge_ros.graph import topics
+
+        wanted = {topics.resolve(name, self.namespace) for name in names}
+        deadline = time.monotonic() + timeout
+        while True:
+            output = self.processes[recorder].output()
+            missing = sorted(t for t in wanted if self._matched(output, t) < 1)
+            exited = any(not p.running() for p in self.processes.values())
+            if not missing or exited or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.05)
+
+    @staticmethod
+    def _matched(output: str, topic: str) -> int:
+        """The publishers the recorder last said ``topic`` is matched to (0: never said)."""
+        from deepforge_ros.graph import topics
+
+        prefix, _, suffix = topics.recorder_matched_line(topic, 0).partition(" 0 ")
+        count = 0
+        for line in output.splitlines():
+            if line.startswith(prefix + " ") and line.endswith(" " + suffix):
+                number = line[len(prefix) + 1:-len(suffix) - 1]
+                count = int(number) if number.isdigit() else count
+        return count
+
     def signal(self, node: str, sig: int) -> None:
         """Send ``sig`` to a node's process, if it is still running."""
         proc = self.processes[node]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import IO
 
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 
@@ -137,6 +138,9 @@ def test_recorder_records_what_was_published_and_finalizes_on_signal(
         stop(recorder)
     assert code == 0, recorder.stderr.read() if recorder.stderr else ""
     assert any(line.startswith(f"bag finalized: {directory}") for line in lines), lines
+    # it said when each topic was matched to the one publisher the contract has
+    for topic in (t for t in topics.TOPICS if t.publishers == 1):
+        assert topics.recorder_matched_line(topics.resolve(topic.name, namespace), 1) in lines
 
     published: dict[str, list[tuple[str, int]]] = {}
     for line in sent.seen[:-1]:
@@ -226,6 +230,50 @@ def test_recorder_refuses_an_existing_bag_directory(tmp_path: Path) -> None:
     assert recorder.returncode == 2
     assert "cannot start" in err and "output_dir" in err and "not an empty directory" in err
     assert (directory / "old_0.mcap").read_bytes() == b"x"
+
+
+@pytest.mark.ros
+def test_a_second_publisher_on_a_contract_topic_is_a_warning_on_log_and_diagnostics(
+        tmp_path: Path) -> None:
+    """Two participants publish on every topic: the recorder names each single-publisher
+    topic of the contract (deepforge/fields, press/wait_time_cmd, ...) as having two, in its
+    log and its recorded /diagnostics status; the topics the contract lets many publish on
+    (measurements, /diagnostics, /clock) are no warning. When the second leaves, it says so."""
+    directory = tmp_path / "bag"
+    recorder = start_recorder(directory, "")
+    publishers: list[subprocess.Popen[str]] = []
+    try:
+        assert recorder.stdout is not None and recorder.stderr is not None
+        out = Lines(recorder.stdout)
+        assert out.wait_for("recording to ", timeout=30)
+        for _ in range(2):
+            publishers.append(subprocess.Popen(
+                [sys.executable, "-m", "tests.procs.bag_procs", "publish", "", "1"], cwd=ROOT,
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                text=True))
+        fields = topics.resolve(topics.FIELDS.name, "")
+        assert out.wait_for(topics.recorder_matched_line(fields, 2), timeout=40), out.seen
+        publishers[1].stdin.close()  # type: ignore[union-attr]
+        assert publishers[1].wait(timeout=20) == 0
+        assert out.wait_for(topics.recorder_matched_line(fields, 1), timeout=20), out.seen
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=20) == 0
+        err = recorder.stderr.read()
+    finally:
+        for proc in [*publishers, recorder]:
+            stop(proc)
+    single = {topics.resolve(t.name, "") for t in topics.TOPICS if t.publishers == 1}
+    warned = set(re.findall(r"(/\S+) has 2 publishers, the contract 1: another participant "
+                            "publishes on it", err))
+    assert warned == single, err
+    with BagReader(directory) as reader:
+        statuses = [deserialize_message(m.data, DiagnosticArray).status[0]
+                    for m in reader.messages() if is_own_status(m.topic, m.data)]
+    flagged = [s for s in statuses if f"{fields} has 2 publishers" in s.message]
+    assert flagged and all(s.level == DiagnosticStatus.WARN for s in flagged)
+    values = {kv.key: kv.value for kv in flagged[0].values}
+    assert values[f"publishers {fields}"] == "2"
+    assert f"{fields} has" not in statuses[-1].message  # the second one left
 
 
 def test_extra_topics_parameter() -> None:

@@ -113,6 +113,7 @@ def press_choices() -> list[str]:
 
 
 CORRECTION_FILE = "grain_correction.json"  # the run's correction state, in its bag directory
+RECORDER_MATCH_TIMEOUT_S = 120.0  # the soft sensor and the controller load their models first
 
 
 def parse_param(text: str) -> tuple[str, str, Any]:
@@ -189,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"deepforge run: {error}", file=sys.stderr)
         return 2
-    from deepforge_ros.graph import auth
+    from deepforge_ros.graph import auth, topics
     from deepforge_ros.io.bag import new_run_id
 
     run_id = new_run_id()
@@ -219,7 +220,18 @@ def run(args: argparse.Namespace) -> int:
     clock = time.monotonic()
     code = 0
     try:
-        graph.start(["recorder", "mpc", "soft_sensor", "plant"])
+        graph.start(["recorder", "mpc", "soft_sensor"])
+        # The press starts once the recorder is matched to the soft sensor and the controller:
+        # what they publish before that reaches the bag late, with a later log time than its
+        # subscribers saw (and the re-run would place it there).
+        missing = graph.wait_for_recording(
+            [t.name for t in (*topics.SOFT_SENSOR_OUTPUTS, *topics.MPC_OUTPUTS)],
+            RECORDER_MATCH_TIMEOUT_S)
+        if missing:
+            print(f"deepforge run: the recorder is not matched to {', '.join(missing)} after "
+                  f"{RECORDER_MATCH_TIMEOUT_S:g} s; starting the press anyway (their first "
+                  "messages may be recorded late)", file=sys.stderr)
+        graph.start(["plant"])
         exit_code = graph.wait("plant", args.timeout)
         if exit_code is None:
             print(f"deepforge run: timed out after {args.timeout:g} s", file=sys.stderr)

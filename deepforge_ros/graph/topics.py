@@ -37,6 +37,9 @@ class Topic:
     type: str  # "pkg/msg/Type"
     qos: QosSpec
     description: str
+    # Publishers the contract has on it per press (0: any number). The recorder warns when it
+    # is matched to more: another participant publishes on the topic.
+    publishers: int = 1
 
 
 SENSOR_DATA = QosSpec("best_effort", "volatile", 5)
@@ -78,18 +81,22 @@ DIE_TEMPERATURE = Topic("press/die_temperature", "sensor_msgs/msg/Temperature", 
 MEASUREMENTS_QOS = QosSpec("reliable", "transient_local", 50)
 PART_MEASUREMENTS = Topic("quality/part_measurements", "deepforge_msgs/msg/PartMeasurement",
                           MEASUREMENTS_QOS,
-                          "grain sizes measured on finished parts (the lab, `deepforge measure`)")
+                          "grain sizes measured on finished parts (the lab, `deepforge measure`)",
+                          publishers=0)
 # The controller's correction learned from them, kept like the per-stroke results: a recorder
 # matched after the controller started still gets the state it started from.
 GRAIN_CORRECTION = Topic("deepforge/grain_correction", "deepforge_msgs/msg/GrainCorrection",
                          RESULTS, "the MPC's learned grain-size bias and planning margin")
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE,
-                    "inference and solve times, model id, fallbacks, stale inputs")
+                    "inference and solve times, model id, fallbacks, stale inputs", publishers=0)
+# Absolute: one per domain, unless several presses share it (then each has <ns>/clock).
 CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", CLOCK_QOS,
-              "sim time of the press cell (plant node)")
+              "sim time of the press cell (plant node)", publishers=0)
 
 # What the soft sensor node publishes (the press waits for these publishers before a cycle).
 SOFT_SENSOR_OUTPUTS: tuple[Topic, ...] = (SURFACE_TEMPERATURE, FIELDS, GRAIN_SIZE_IMAGE)
+# What the controller publishes (besides /diagnostics).
+MPC_OUTPUTS: tuple[Topic, ...] = (WAIT_TIME_CMD, GRAIN_CORRECTION)
 TOPICS: tuple[Topic, ...] = (IR_IMAGE, PRESS_EVENTS, SURFACE_TEMPERATURE, FIELDS, WAIT_TIME_CMD,
                              GROUND_TRUTH, GRAIN_SIZE_IMAGE, DIE_TEMPERATURE, PART_MEASUREMENTS,
                              GRAIN_CORRECTION, DIAGNOSTICS, CLOCK)
@@ -99,6 +106,16 @@ PLANT_NODE = "plant"
 SOFT_SENSOR_NODE = "soft_sensor"
 MPC_NODE = "mpc"
 RECORDER_NODE = "recorder"
+
+
+def recorder_matched_line(topic: str, publishers: int) -> str:
+    """The line the recorder prints when ``topic`` (absolute) has a new publisher count.
+
+    ``deepforge run`` starts the press once the soft sensor's and the controller's topics are
+    matched, so that no message of theirs reaches the bag late, from a publisher's history,
+    with a later log time.
+    """
+    return f"recording {topic} from {publishers} publisher(s)"
 
 
 def topic_by_name(name: str) -> Topic:

@@ -10,6 +10,14 @@ killed with SIGKILL keeps everything but about the last flush period. On SIGINT 
 ``run_node``'s shutdown path calls ``close``, which finalizes the bag (summary, statistics,
 ``metadata.yaml``). Publishes its progress on ``/diagnostics``.
 
+Publishers: the recorder watches how many publishers each subscription is matched to and
+prints ``recording <topic> from <n> publisher(s)`` whenever that changes (``deepforge run``
+starts the press once the soft sensor's and the controller's topics are matched: a message
+published before its match would reach the bag late, from the publisher's history, with a
+later log time). A topic matched to more publishers than the contract has
+(``graph.topics.Topic.publishers``) is a WARN on the log and on ``/diagnostics``, naming the
+topic: another participant publishes on it (a second soft sensor, a forger).
+
 A full disk (ENOSPC, EDQUOT) or an I/O error stops the recording, not the node: the writer
 seals the bag with a summary and ``metadata.yaml`` that count only what is on disk, marked
 incomplete with the reason; the recorder logs one error, reports ERROR on ``/diagnostics``
@@ -63,6 +71,7 @@ IMAGE_TYPES = frozenset({"sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedIma
 # What an extra topic is requested with: best effort matches reliable and best-effort publishers.
 EXTRA_TOPIC_QOS = QosSpec("best_effort", "volatile", 10)
 FLUSH_CHECKS_PER_PERIOD = 10  # the open chunk's age is checked this often per flush period
+MATCH_CHECK_PERIOD_S = 0.1  # how often the matched publishers are counted
 
 
 def parse_extra_topics(text: str) -> list[tuple[str, str]]:
@@ -122,11 +131,11 @@ class RecorderNode(DeepForgeNode):
         self.dropped = 0  # messages received after the recording stopped
         directory = (Path(self.param("output_dir")) if self.param("output_dir")
                      else default_bag_directory())
-        recorded = [(t.name, t.type, t.qos) for t in topics.TOPICS]
-        recorded += [(name, type_name, EXTRA_TOPIC_QOS)
+        recorded = [(t.name, t.type, t.qos, t.publishers) for t in topics.TOPICS]
+        recorded += [(name, type_name, EXTRA_TOPIC_QOS, 0)
                      for name, type_name in parse_extra_topics(self.param("extra_topics"))]
         try:
-            classes = {type_name: message_class(type_name) for _, type_name, _ in recorded}
+            classes = {type_name: message_class(type_name) for _, type_name, _, _ in recorded}
         except LookupError as error:
             raise ParameterError(str(error)) from None
         try:
@@ -136,14 +145,16 @@ class RecorderNode(DeepForgeNode):
                                               CUSTOM_RUN_ID_KEY: directory.name})
         except (BagError, OSError) as error:
             raise ParameterError(f"output_dir: {error}") from None
-        self._recording = []
+        self._recording: list[tuple[str, Any, int]] = []  # (topic, subscription, publishers)
+        self.matched: dict[str, int] = {}  # publishers each subscription was last matched to
         try:
-            for name, type_name, qos in recorded:
+            for name, type_name, qos, publishers in recorded:
                 resolved = self.resolve_topic_name(name)
                 self.bag.add_topic(resolved, type_name, qos)
-                self._recording.append(self.create_subscription(
+                self._recording.append((resolved, self.create_subscription(
                     classes[type_name], name, self._callback(resolved),
-                    qos_profile(receive_qos(qos, type_name)), raw=True))
+                    qos_profile(receive_qos(qos, type_name)), raw=True), publishers))
+                self.matched[resolved] = 0
         except MessageDefinitionError as error:
             self.bag.close()
             raise ParameterError(str(error)) from None
@@ -154,6 +165,8 @@ class RecorderNode(DeepForgeNode):
             clock=steady)
         self._diagnostics_timer = self.create_timer(
             float(self.param("diagnostics_period_s")), self.on_diagnostics, clock=steady)
+        self._match_timer = self.create_timer(MATCH_CHECK_PERIOD_S, self.count_publishers_matched,
+                                              clock=steady)
         self.add_post_set_parameters_callback(lambda _changed: self._reconfigure())
         print(f"recording to {self.bag.directory}", flush=True)
         self.get_logger().info(f"recording {len(recorded)} topics to {self.bag.path}")
@@ -182,6 +195,30 @@ class RecorderNode(DeepForgeNode):
         except BagWriteError as error:
             self.dropped += 1
             self._stopped(error)
+
+    def count_publishers_matched(self) -> None:
+        """Say when a subscription's matched publishers change; warn above the contract's."""
+        for topic, subscription, expected in self._recording:
+            count = int(subscription.get_publisher_count())
+            if count == self.matched[topic]:
+                continue
+            self.matched[topic] = count
+            print(topics.recorder_matched_line(topic, count), flush=True)
+            if expected and count > expected:
+                self.get_logger().warning(self.excess_publishers(topic, count, expected))
+                self.on_diagnostics()
+
+    def surplus(self) -> list[str]:
+        """The topics matched to more publishers than the contract has, with their counts."""
+        return [self.excess_publishers(topic, self.matched[topic], expected)
+                for topic, _, expected in self._recording
+                if expected and self.matched[topic] > expected]
+
+    @staticmethod
+    def excess_publishers(topic: str, count: int, expected: int) -> str:
+        """One line: a topic with more publishers than the contract has."""
+        return (f"{topic} has {count} publishers, the contract {expected}: another "
+                "participant publishes on it")
 
     def _flush_if_due(self) -> None:
         if self._failure is not None:
@@ -217,6 +254,8 @@ class RecorderNode(DeepForgeNode):
         for name, (count, size) in counts.items():
             values[f"messages {name}"] = count
             values[f"bytes {name}"] = size
+        for name, publishers in self.matched.items():
+            values[f"publishers {name}"] = publishers
         return values
 
     def on_diagnostics(self) -> None:
@@ -231,6 +270,9 @@ class RecorderNode(DeepForgeNode):
             return
         level = OK if self.bag.message_count else WARN
         text = "recording" if self.bag.message_count else "recording, nothing received yet"
+        surplus = self.surplus()
+        if surplus:
+            level, text = WARN, f"{text}; {'; '.join(surplus)}"
         self.diagnose(level, text, self.status_values(), "bag")
 
     def close(self) -> None:
