@@ -22,7 +22,9 @@ recorded ``deepforge/grain_correction`` states (0: the fixed margin), from then 
 measurement is applied where its log time puts it: one that reached the controller between two
 decisions of a part, in a bag whose recorder matched the soft sensor or the lab late (their
 messages then carry later log times than the controller saw them), can land on the other side
-of a decision, and the diff then shows that decision as different. Given the
+of a decision, and the diff then shows that decision as different (``deepforge run`` starts
+the press only once the recorder is matched to both, so its bags have the nodes' order; a
+graph started otherwise may not). Given the
 lab's public keys, only measurements they verify are applied, as a controller with
 ``measurement_public_keys`` applied only those; the diff counts the applied measurements and
 lists the refused with their reasons.
