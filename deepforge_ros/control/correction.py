@@ -639,8 +639,11 @@ class GrainCorrection:
         """Load the press's state, or start from the prior; never raises for a bad file.
 
         A corrupt or foreign file is moved aside (``<name>.corrupt-<ns>``, nothing is lost)
-        and the correction starts from the prior, the conservative side: the margin of the
-        prior is at least the margin a press's measurements earned.
+        and the correction starts from the prior. That is not always the conservative side:
+        on a press whose parts came out finer than predicted the prior's margin is the
+        larger, on one whose parts came out coarser (a learned positive bias) it is the
+        smaller, until new measurements teach the bias again; the note says so, and the
+        moved-aside file can be put back.
 
         Returns:
             The correction and a one-line note of what happened ("" when the file was read).
