@@ -73,6 +73,7 @@ from deepforge_ros.nodes.common import (
     WARN,
     DeepForgeNode,
     Param,
+    bounded,
     one_of,
     publisher_names,
     qos_profile,
@@ -432,7 +433,7 @@ class PlantNode(DeepForgeNode):
     def no_command(self, workpiece: str, k: int, wait_s: float, detail: str) -> None:
         """Wait k ran without a command for it: count it and warn."""
         self.counts["waits_without_command"] += 1
-        text = f"{workpiece} wait {k} ran {wait_s:g} s {detail}"
+        text = bounded(f"{workpiece} wait {k} ran {wait_s:g} s {detail}")
         self.get_logger().warning(text)
         self.diagnose(WARN, text, self._values(), "commands")
 

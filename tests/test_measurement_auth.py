@@ -23,7 +23,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from deepforge_ros.control.correction import GrainCorrection, Measurement, all_nodes
 from deepforge_ros.graph import auth, topics
 from deepforge_ros.graph.data import Command, Event, Phase
-from deepforge_ros.graph.learning import CorrectionKeeper, SimulatedLab
+from deepforge_ros.graph.learning import CONFLICTS_KEPT, CorrectionKeeper, SimulatedLab
 from deepforge_ros.launching import NodeGraph
 from deepforge_ros.nodes import convert
 from deepforge_ros.spec import load_spec
@@ -185,6 +185,118 @@ def test_a_forged_prediction_makes_a_conflict_never_a_smaller_margin(
     assert "wp-2" not in keeper.correction.predictions
 
 
+@pytest.mark.parametrize("held", [True, False], ids=["measurement-held", "forged-before-wait-end"])
+def test_a_measurement_compared_with_a_forged_prediction_is_undone_when_the_genuine_comes(
+        lab, tmp_path: Path, held: bool) -> None:
+    """The forger's y3 reaches the controller before the soft sensor's: the genuine signed
+    measurement is compared with it and moves the bias (the attack review moved it by
+    -0.5 um over 30 parts without a warning). The genuine y3 that follows is a second,
+    different prediction of a part learned from: the update is taken back exactly, the part
+    is a conflict, and the replayed measurement is refused."""
+    grain = predicted_grain()
+    keepers = []
+    for name in ("attacked", "reference"):
+        keeper, _ = CorrectionKeeper.open(tmp_path / f"{name}.json", "press1", SPEC, 0.1, 2.0,
+                                          verifier_for(lab))
+        for event in wait_ends("wp-0"):  # one honest part learned from first
+            keeper.on_event(event)
+        keeper.on_fields(fields_of("wp-0", 3, grain))
+        assert keeper.on_measurement(lab.sign(lab_measurement("wp-0", grain, bias=1.0))).changed
+        keepers.append(keeper)
+    keeper, honest = keepers
+    for event in wait_ends("wp-1"):  # the reference: wp-1 forged and predicted, not measured
+        honest.on_event(event)
+    honest.on_fields(fields_of("wp-1", 3, grain))
+    reference = json.loads(json.dumps(honest.correction.to_json()))
+    forged, signed = grain + 6.0, lab.sign(lab_measurement("wp-1", grain, bias=0.5))
+    if held:  # the lab is faster than the soft sensor; the forger answers WAIT_END 3 first
+        keeper.on_fields(fields_of("wp-1", 2, grain))
+        assert "held" in keeper.on_measurement(signed).info[0]
+        for event in wait_ends("wp-1"):
+            keeper.on_event(event)
+        applied = keeper.on_fields(fields_of("wp-1", 3, forged))
+    else:  # the forged y3 before WAIT_END 3, the measurement before the genuine y3
+        keeper.on_fields(fields_of("wp-1", 3, forged))
+        for event in wait_ends("wp-1"):
+            keeper.on_event(event)
+        applied = keeper.on_measurement(signed)
+    assert applied.changed and keeper.correction.measurements == 2
+    assert keeper.correction.mean_um < honest.correction.mean_um  # moved down
+    genuine = keeper.on_fields(fields_of("wp-1", 3, grain))
+    assert genuine.changed
+    assert any("a second final prediction differs from the first by up to 6 um" in w
+               for w in genuine.warnings)
+    assert any("its measurement's update is undone" in w for w in genuine.warnings)
+    after = json.loads(json.dumps(keeper.correction.to_json()))
+    for doc in (after, reference):  # (the receive times of wp-0's measurement differ)
+        doc["log"] = [{k: v for k, v in u.items() if k != "received_at_ns"} for u in doc["log"]]
+    assert {k: after[k] for k in ("posterior", "measurements", "measured", "log")} == {
+        k: reference[k] for k in ("posterior", "measurements", "measured", "log")}
+    assert GrainCorrection.load(tmp_path / "attacked.json").measurements == 1  # saved
+    assert not keeper.on_measurement(signed).changed  # the replay: a conflict, refused
+
+
+def test_an_update_later_parts_built_on_is_not_undone_but_said(lab, tmp_path: Path) -> None:
+    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
+                                      verifier_for(lab))
+    grain = predicted_grain()
+    for part in ("wp-1", "wp-2"):
+        for event in wait_ends(part):
+            keeper.on_event(event)
+        keeper.on_fields(fields_of(part, 3, grain))
+    assert keeper.on_measurement(lab.sign(lab_measurement("wp-1", grain, bias=1.0))).changed
+    assert keeper.on_measurement(lab.sign(lab_measurement("wp-2", grain, bias=1.0))).changed
+    state = keeper.correction.to_json()
+    late = keeper.on_fields(fields_of("wp-1", 3, grain + 2.0))
+    assert any("cannot be undone; check the correction" in w for w in late.warnings)
+    assert keeper.correction.to_json()["posterior"] == state["posterior"]
+
+
+def test_a_conflict_pushed_out_by_junk_conflicts_still_refuses_its_signed_measurement(
+        lab, tmp_path: Path) -> None:
+    """The conflict list is bounded (200): junk conflicts push a genuine one out, then a
+    forged y3 and WAIT_END 3 make the part look new. The genuine signed measurement that was
+    refused for the conflict stays refused when it is replayed (only the lab's verified
+    measurements fill that list, which the forger cannot)."""
+    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
+                                      verifier_for(lab))
+    grain = predicted_grain()
+    for event in wait_ends("wp-1"):
+        keeper.on_event(event)
+    keeper.on_fields(fields_of("wp-1", 3, grain))
+    keeper.on_fields(fields_of("wp-1", 3, grain + 1.0))  # the conflict
+    signed = lab.sign(lab_measurement("wp-1", grain, bias=0.0))
+    assert not keeper.on_measurement(signed).changed
+    for i in range(CONFLICTS_KEPT + 5):
+        keeper.on_fields(fields_of(f"junk-{i}", 3, grain))
+        keeper.on_fields(fields_of(f"junk-{i}", 3, grain + 1.0))
+    assert "wp-1" not in keeper.conflicts
+    for event in wait_ends("wp-1"):
+        keeper.on_event(event)
+    keeper.on_fields(fields_of("wp-1", 3, grain + 8.0))
+    replay = keeper.on_measurement(signed)
+    assert not replay.changed and keeper.correction.measurements == 0
+    assert "its measurement was refused before" in replay.warnings[0]
+
+
+def test_fields_and_events_with_huge_ids_are_ignored_in_one_short_line(
+        lab, tmp_path: Path) -> None:
+    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
+                                      verifier_for(lab))
+    grain = predicted_grain()
+    huge = "w" * 200_000
+    for event in wait_ends(huge):
+        assert not keeper.on_event(event).changed
+    [warning] = keeper.on_fields(fields_of(huge, 3, grain)).warnings
+    assert "a workpiece id of 200000 characters (at most 128)" in warning and len(warning) < 200
+    assert not keeper.correction.predictions and not keeper.last_waits
+    assert (tmp_path / "c.json").exists() is False  # nothing was saved for it
+    from deepforge_ros.nodes.common import TEXT_MAX_CHARS, bounded
+    assert bounded("x" * 10) == "x" * 10
+    cut = bounded("x" * 8_000_000)
+    assert len(cut) < TEXT_MAX_CHARS + 40 and cut.endswith("... (8000000 characters)")
+
+
 def test_a_part_is_learned_from_once_and_ids_are_bounded(lab, tmp_path: Path) -> None:
     keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
                                       verifier_for(lab))
@@ -194,10 +306,10 @@ def test_a_part_is_learned_from_once_and_ids_are_bounded(lab, tmp_path: Path) ->
     keeper.on_fields(fields_of("wp-1", 3, grain))
     signed = lab.sign(lab_measurement("wp-1", grain, bias=2.0))
     assert keeper.on_measurement(signed).changed
-    # The prediction is spent: a republished y3 cannot bring the part back to be learned
-    # from again, however many measurements later.
+    # The prediction is spent: the y3 delivered again changes nothing, and a republished one
+    # cannot bring the part back to be learned from again, however many measurements later.
     assert "wp-1" not in keeper.correction.predictions
-    assert not keeper.on_fields(fields_of("wp-1", 3, grain + 1.0)).changed
+    assert not keeper.on_fields(fields_of("wp-1", 3, grain)).changed
     keeper.correction.measured.clear()  # as if MEASURED_KEPT later parts had pushed it out
     replay = keeper.on_measurement(signed)
     assert not replay.changed and "no prediction of this part is kept" in replay.warnings[0]

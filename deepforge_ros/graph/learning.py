@@ -23,7 +23,11 @@ part that differs from the first (another publisher on ``deepforge/fields`` or
 ``press/events``: neither topic is authenticated) makes the part a conflict: its prediction is
 forgotten, its measurement will be refused, and the warning says so. A forged prediction can
 then only keep a part from being learned from, loudly, never move the correction: published
-after the genuine one it is a conflict, published before it the genuine one makes it one.
+after the genuine one it is a conflict, published before it the genuine one makes it one. If
+the part was learned from in between (its measurement came before the genuine y3), its update
+is taken back, exactly when nothing changed the correction since, and a warning says when it
+cannot be. A verified measurement refused for a conflict is refused again when replayed.
+Workpiece ids longer than ``ID_MAX_CHARS`` on fields and events are ignored.
 
 Signed measurements (SECURITY.md): a keeper given a ``MeasurementVerifier`` applies only
 measurements signed by one of its lab keys and unchanged since; any other is refused with the
@@ -40,6 +44,7 @@ Plain Python: no rclpy.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections.abc import Mapping
@@ -52,6 +57,8 @@ import numpy.typing as npt
 
 from deepforge_ros import layout
 from deepforge_ros.control.correction import (
+    ID_MAX_CHARS,
+    MEASURED_KEPT,
     GrainCorrection,
     Measurement,
     MeasurementError,
@@ -68,7 +75,10 @@ CONFLICTS_KEPT = 200  # parts with conflicting predictions or last waits (their 
 # is refused while they are remembered; after that, no prediction of them is kept either)
 REFUSAL_MAX_CHARS = 300  # the last refusal as /diagnostics repeats it
 IN_PROGRESS_KEPT = 8  # parts whose y1/y2 arrived, y3 not yet
+LEARNED_KEPT = 64  # parts learned from: the y3 and last wait their measurement was compared with
 STATE_DIR = "deepforge"  # below $ROS_HOME
+# What a measurement's update changes in the correction (and an undo sets back).
+_UNDONE = ("coef_um", "precision", "nu", "scale2_um2", "measurements", "measured", "log")
 DEFAULT_LAB_METHOD = "simulated metallography (FE plant, all field-A nodes)"
 
 
@@ -136,6 +146,11 @@ class CorrectionKeeper:
         self.final: dict[str, npt.NDArray[np.float64]] = {}  # y3 waiting for WAIT_END 3
         self.held: dict[str, tuple[Measurement, int | None]] = {}
         self.conflicts: dict[str, str] = {}  # part -> why it is not learned from
+        # part -> (y3 grain field, last wait) its measurement was compared with
+        self.learned_from: dict[str, tuple[npt.NDArray[np.float64], float]] = {}
+        self.undo: tuple[str, dict[str, Any]] | None = None  # the latest update's part, before
+        # parts whose verified measurement was refused for a conflict (only the lab fills it)
+        self.refused_parts: dict[str, None] = {}
         self.last_update: Update | None = correction.log[-1] if correction.log else None
         self.start_problem = ""  # the state file was refused at start
         self.save_problem = ""  # the latest save failed
@@ -167,10 +182,12 @@ class CorrectionKeeper:
         if event.phase != Phase.WAIT_END or event.stroke_index != layout.N_STROKES:
             return Outcome()
         workpiece, wait = event.workpiece_id, float(event.wait_time_s)
-        if workpiece in self.conflicts:
+        if workpiece in self.conflicts or len(workpiece) > ID_MAX_CHARS:
             return Outcome()
         kept = self.correction.predictions.get(workpiece)
-        first = self.last_waits.get(workpiece, kept[-1] if kept else None)
+        learned = self.learned_from.get(workpiece)
+        first = self.last_waits.get(workpiece, kept[-1] if kept else (
+            learned[1] if learned else None))
         if first is not None or workpiece in self.correction.measured:
             if first is not None and first != wait:
                 return self._conflict(workpiece, f"a second WAIT_END 3 says {wait:g} s, the "
@@ -190,6 +207,10 @@ class CorrectionKeeper:
         if fields.source != Source.SOFT_SENSOR:
             return Outcome()
         workpiece = fields.workpiece_id
+        if len(workpiece) > ID_MAX_CHARS:
+            return Outcome(warnings=[f"fields ignored: a workpiece id of {len(workpiece)} "
+                                     f"characters (at most {ID_MAX_CHARS}): "
+                                     f"{workpiece[:40]!r}..."])
         if fields.stroke_index < layout.N_STROKES:
             self._in_progress(workpiece)
             return Outcome()
@@ -197,8 +218,9 @@ class CorrectionKeeper:
         if workpiece in self.conflicts:
             return Outcome()
         kept = self.correction.predictions.get(workpiece)
-        first = (self.final.get(workpiece) if kept is None else
-                 np.asarray(kept[:-1]).reshape(layout.N_ROWS, layout.N_COLS))
+        learned = self.learned_from.get(workpiece)
+        first = (np.asarray(kept[:-1]).reshape(layout.N_ROWS, layout.N_COLS) if kept else
+                 self.final.get(workpiece, learned[0] if learned else None))
         if first is not None or workpiece in self.correction.measured:
             if first is not None and not np.array_equal(first, grain):
                 change = float(np.abs(grain - first).max())
@@ -232,7 +254,32 @@ class CorrectionKeeper:
         held = self.held.pop(workpiece, None)
         if held is not None:
             outcome.merge(self._refused(f"{workpiece}: {why}"))
+        if self.learned_from.pop(workpiece, None) is not None:
+            outcome.merge(self._undo_update(workpiece))
+            forgotten = True
         return outcome.merge(self.save()) if forgotten else outcome
+
+    def _undo_update(self, workpiece: str) -> Outcome:
+        """A part learned from turned out a conflict: take its update back if it is the latest.
+
+        Exact while nothing changed the correction since (no other part recorded or measured);
+        otherwise the update stays and the warning says so.
+        """
+        c = self.correction
+        if self.undo is not None and self.undo[0] == workpiece and all(
+                getattr(c, name) == value for name, value in self.undo[1]["after"].items()):
+            for name, value in self.undo[1]["before"].items():
+                setattr(c, name, value)
+            self.undo = None
+            self.last_update = c.log[-1] if c.log else None
+            self.detail = f"{workpiece}: its measurement's update is undone (a conflict)"
+            return Outcome(changed=True, warnings=[
+                f"{workpiece}: the part was learned from already: its measurement's update "
+                f"is undone; {c.describe()}"])
+        return Outcome(warnings=[
+            f"{workpiece}: the part was learned from already and later parts changed the "
+            "correction since: its update cannot be undone; check the correction (its state "
+            f"file, {self.path}) against the lab's results"])
 
     def _record(self, workpiece: str) -> Outcome:
         """Record a part's prediction once its y3 and its applied last wait are known."""
@@ -270,9 +317,14 @@ class CorrectionKeeper:
             reason = self.verifier.verify(m)
             if reason is not None:
                 return self._refused(f"{workpiece}: {reason}")
-        if workpiece in self.conflicts:
-            return self._refused(f"{workpiece}: {self.conflicts[workpiece]}; the part is not "
-                                 "learned from")
+        if workpiece in self.conflicts or workpiece in self.refused_parts:
+            if self.verifier is not None:  # a genuine one: its replays are refused for good
+                self.refused_parts.pop(workpiece, None)
+                self.refused_parts[workpiece] = None
+                while len(self.refused_parts) > MEASURED_KEPT:
+                    del self.refused_parts[next(iter(self.refused_parts))]
+            why = self.conflicts.get(workpiece, "its measurement was refused before")
+            return self._refused(f"{workpiece}: {why}; the part is not learned from")
         if self._redelivered(m):
             return Outcome(info=[f"{workpiece}: measurement applied already (delivered again), "
                                  "ignored"])
@@ -291,10 +343,20 @@ class CorrectionKeeper:
         return self._apply(m, received_at_ns)
 
     def _apply(self, m: Measurement, received_at_ns: int | None) -> Outcome:
+        c = self.correction
+        kept = c.predictions.get(m.workpiece_id)
+        before = {name: copy.deepcopy(getattr(c, name)) for name in _UNDONE}
         try:
-            update = self.correction.apply(m, self.spec, received_at_ns)
+            update = c.apply(m, self.spec, received_at_ns)
         except MeasurementError as error:
             return self._refused(str(error))
+        if kept is not None:  # what it was compared with, for a conflict that comes later
+            self.learned_from[m.workpiece_id] = (
+                np.asarray(kept[:-1]).reshape(layout.N_ROWS, layout.N_COLS), kept[-1])
+            while len(self.learned_from) > LEARNED_KEPT:
+                del self.learned_from[next(iter(self.learned_from))]
+            self.undo = (m.workpiece_id, {"before": before, "after": {
+                name: copy.deepcopy(getattr(c, name)) for name in _UNDONE}})
         self.last_update = update
         self.detail = (f"{update.workpiece_id}: measured max {update.measured_max_um:.2f} um vs "
                        f"predicted {update.predicted_max_um:.2f} um over {update.nodes} node(s) "

@@ -45,6 +45,14 @@ OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN
 ERROR = DiagnosticStatus.ERROR
 STALE = DiagnosticStatus.STALE
+# A status message, a status value or a warning as logged: ids and texts come from other
+# participants (a 4 MB workpiece id made an 8 MB warning), so they are cut to this length.
+TEXT_MAX_CHARS = 500
+
+
+def bounded(text: str, limit: int = TEXT_MAX_CHARS) -> str:
+    """``text`` cut to ``limit`` characters, saying how long it was."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 class ParameterError(ValueError):
@@ -246,14 +254,15 @@ class DeepForgeNode(Node):
         """Publish one status on /diagnostics.
 
         Its name is ``<node>: <what>`` and its hardware id the namespace, i.e. the press; the
-        garbage collector's pauses are added to ``values``.
+        garbage collector's pauses are added to ``values``. The message and every value are
+        cut to ``TEXT_MAX_CHARS``.
         """
         status = DiagnosticStatus()
         status.level = level if isinstance(level, bytes) else bytes([level])
         status.name = f"{self.get_fully_qualified_name()}{': ' + what if what else ''}"
-        status.message = message
+        status.message = bounded(message)
         status.hardware_id = self.get_namespace()
-        status.values = [KeyValue(key=k, value=str(v))
+        status.values = [KeyValue(key=bounded(k), value=bounded(str(v)))
                          for k, v in {**(values or {}), **self.gc.values()}.items()]
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()

@@ -53,7 +53,16 @@ from deepforge_ros.graph.learning import (
 )
 from deepforge_ros.model.inference import SoftSensor
 from deepforge_ros.nodes import convert
-from deepforge_ros.nodes.common import OK, WARN, DeepForgeNode, Param, one_of, run_node, usage
+from deepforge_ros.nodes.common import (
+    OK,
+    WARN,
+    DeepForgeNode,
+    Param,
+    bounded,
+    one_of,
+    run_node,
+    usage,
+)
 from deepforge_ros.nodes.event_sources import EventSourceMonitor
 from deepforge_ros.spec import DEFAULT_SPEC_FILE, load_spec
 
@@ -135,7 +144,6 @@ class MPCNode(DeepForgeNode):
         self.counts = {"commands": 0, "fallbacks": 0, "events_ignored": 0}
         self.sources = EventSourceMonitor(self, self.decider.tracker)  # flood, second press
         self.last: Command | None = None
-        self.predicted_final: dict[str, float] = {}
         self.pub = self.publisher(topics.WAIT_TIME_CMD, WaitTimeCommand)
         self.correction_pub = self.publisher(topics.GRAIN_CORRECTION, GrainCorrection)
         self.subscription(topics.SURFACE_TEMPERATURE, SurfaceTemperature, self.on_contour)
@@ -223,14 +231,12 @@ class MPCNode(DeepForgeNode):
         self._send(self.decider.on_contour(convert.contour_from_msg(msg)))
 
     def on_fields(self, msg: MicrostructureField) -> None:
-        """The soft sensor's fields: keep the predicted largest grain in field A (diagnostics)."""
+        """The soft sensor's fields: the keeper keeps a part's y3 for its measurement."""
         try:
             fields = convert.fields_from_msg(msg)
         except ValueError as error:
             self._warn(f"fields ignored: {error}")
             return
-        grain = fields.data[layout.GRAIN_SIZE][self.spec.mask]
-        self.predicted_final[fields.workpiece_id] = float(grain.max())
         self._report(self.keeper.on_fields(fields))
 
     def on_measurement(self, msg: PartMeasurement) -> None:
@@ -275,7 +281,7 @@ class MPCNode(DeepForgeNode):
 
     def _warn(self, text: str, what: str = "input") -> None:
         self.counts["events_ignored"] += text.startswith("event ignored")
-        self.get_logger().warning(text)
+        self.get_logger().warning(bounded(text))
         self.diagnose(WARN, text, self._values(), what)
 
     def _values(self) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from deepforge_ros.nodes.common import (
     WARN,
     DeepForgeNode,
     Param,
+    bounded,
     run_node,
     usage,
 )
@@ -240,8 +241,8 @@ class SoftSensorNode(DeepForgeNode):
             self._problem(warning)
 
     def _problem(self, text: str) -> None:
-        self.last_problem = text
-        self.get_logger().warning(text)
+        self.last_problem = bounded(text)
+        self.get_logger().warning(self.last_problem)
         self.diagnose(WARN, text, self._values(), "input")
 
     def _frame_rate_hz(self, now: float) -> float:
