@@ -109,3 +109,23 @@ def test_run_with_a_remapped_camera_records_it_and_reruns_from_it(tmp_path: Path
     blind = deepforge("replay", str(bag), "--rerun", "--json")
     assert blind.returncode == 1
     assert not json.loads(blind.stdout)["identical"]
+
+
+def test_run_starts_the_press_only_once_the_recorder_hears_the_nodes(tmp_path: Path) -> None:
+    """deepforge run waits for the recorder's matched lines of the soft sensor's and the
+    controller's topics before it starts the press; a node that dies at start (a corrupt
+    checkpoint) stops the run in one line per node, and no press is started without it."""
+    run = deepforge("run", "--mode", "lockstep", "--no-plot", "--bags", str(tmp_path / "ok"))
+    assert run.returncode == 0, run.stderr[-3000:]
+    logs = next((tmp_path / "ok").glob("*/logs"))
+    recorder = (logs / "recorder.log").read_text()
+    for topic in (*topics.SOFT_SENSOR_OUTPUTS, *topics.MPC_OUTPUTS):
+        assert topics.recorder_matched_line(topics.resolve(topic.name, "press1"), 1) in recorder
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    bad = deepforge("run", "--mode", "lockstep", "--no-plot", "--checkpoint", str(corrupt),
+                    "--bags", str(tmp_path / "bad"), timeout=120)
+    assert bad.returncode == 1
+    assert "exited with 2 before the press started: " in bad.stderr
+    assert "not a torch checkpoint" in bad.stderr
+    assert not list((tmp_path / "bad").glob("*/logs/plant.log"))  # the press never started

@@ -410,9 +410,10 @@ def test_a_run_with_the_plant_lab_learns_reports_and_reruns(tmp_path: Path) -> N
     assert bad.returncode == 2 and "--risk" in bad.stderr and "0.7" in bad.stderr
     # A lab delay of one part: every measurement reaches the controller after the decisions it
     # could change, so the re-run below is exact. (With no delay, a measurement can reach the
-    # controller between two decisions of the next part, and a recorder that matched the
-    # soft sensor late holds its fields with later log times than the controller saw them:
-    # the re-run cannot place the measurement exactly, and said so in 1 of 4 CI runs.)
+    # controller between two decisions of the next part; the re-run places it by its log
+    # time, which can fall on the other side of a decision by the delivery's milliseconds. A
+    # recorder that matched the soft sensor late made that seconds and failed 1 of 4 CI
+    # runs, before deepforge run waited for the recorder's matches.)
     result = deepforge("run", "--mode", "lockstep", "--cycles", "2", "--measure-every", "1",
                        "--lab-delay", "1", "--press", "grain-growth-2x", "--risk", "0.05",
                        "--no-plot", "--json", "--bags", str(tmp_path))

@@ -269,11 +269,47 @@ def test_a_second_publisher_on_a_contract_topic_is_a_warning_on_log_and_diagnost
     with BagReader(directory) as reader:
         statuses = [deserialize_message(m.data, DiagnosticArray).status[0]
                     for m in reader.messages() if is_own_status(m.topic, m.data)]
-    flagged = [s for s in statuses if f"{fields} has 2 publishers" in s.message]
+    flagged = [s for s in statuses if f"{fields} had more publishers than the contract's 1"
+               in s.message]
     assert flagged and all(s.level == DiagnosticStatus.WARN for s in flagged)
     values = {kv.key: kv.value for kv in flagged[0].values}
     assert values[f"publishers {fields}"] == "2"
-    assert f"{fields} has" not in statuses[-1].message  # the second one left
+    last = {kv.key: kv.value for kv in statuses[-1].values}
+    assert last[f"publishers {fields}"] == "1"  # the second one left (the WARN holds 30 s)
+
+
+@pytest.mark.ros
+def test_a_publisher_that_comes_and_goes_between_two_polls_is_still_counted(
+        tmp_path: Path) -> None:
+    """A forger's publisher on deepforge/fields lives only until it is matched and has
+    published one message (milliseconds): the middleware's matched events still show the
+    recorder two publishers where the contract has one, and it warns once for the three."""
+    directory = tmp_path / "bag"
+    recorder = start_recorder(directory, "")
+    genuine: subprocess.Popen[str] | None = None
+    try:
+        assert recorder.stdout is not None and recorder.stderr is not None
+        out = Lines(recorder.stdout)
+        assert out.wait_for("recording to ", timeout=30)
+        genuine = subprocess.Popen(
+            [sys.executable, "-m", "tests.procs.bag_procs", "publish", "", "1"], cwd=ROOT,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        fields = topics.resolve(topics.FIELDS.name, "")
+        assert out.wait_for(topics.recorder_matched_line(fields, 1), timeout=40), out.seen
+        forger = subprocess.run(
+            [sys.executable, "-m", "tests.procs.bag_procs", "flash", "", topics.FIELDS.name,
+             "3"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert forger.returncode == 0 and "flashed" in forger.stdout, forger.stderr
+        time.sleep(1.0)
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=20) == 0
+        err = recorder.stderr.read()
+    finally:
+        for proc in (genuine, recorder):
+            if proc is not None:
+                stop(proc)
+    warnings = re.findall(r"(/\S+) has (\d+) publishers, the contract 1", err)
+    assert warnings == [(fields, "2")], err  # one warning (rate-limited), for the topic
 
 
 def test_extra_topics_parameter() -> None:

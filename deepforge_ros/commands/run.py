@@ -227,19 +227,26 @@ def run(args: argparse.Namespace) -> int:
         missing = graph.wait_for_recording(
             [t.name for t in (*topics.SOFT_SENSOR_OUTPUTS, *topics.MPC_OUTPUTS)],
             RECORDER_MATCH_TIMEOUT_S)
-        if missing:
-            print(f"deepforge run: the recorder is not matched to {', '.join(missing)} after "
-                  f"{RECORDER_MATCH_TIMEOUT_S:g} s; starting the press anyway (their first "
-                  "messages may be recorded late)", file=sys.stderr)
-        graph.start(["plant"])
-        exit_code = graph.wait("plant", args.timeout)
-        if exit_code is None:
-            print(f"deepforge run: timed out after {args.timeout:g} s", file=sys.stderr)
+        dead = {n: p.popen.returncode for n, p in graph.processes.items() if not p.running()}
+        for node, returned in dead.items():  # no press without them
+            last = (graph.processes[node].output().strip().splitlines() or [""])[-1]
+            print(f"deepforge run: {node} exited with {returned} before the press started: "
+                  f"{last[:300]}", file=sys.stderr)
             code = 1
-        elif exit_code != 0:
-            print(f"deepforge run: plant_node exited with {exit_code}:\n"
-                  f"{graph.processes['plant'].output()[-2000:]}", file=sys.stderr)
-            code = 1
+        if not dead:
+            if missing:
+                print(f"deepforge run: the recorder is not matched to {', '.join(missing)} "
+                      f"after {RECORDER_MATCH_TIMEOUT_S:g} s; starting the press anyway (their "
+                      "first messages may be recorded late)", file=sys.stderr)
+            graph.start(["plant"])
+            exit_code = graph.wait("plant", args.timeout)
+            if exit_code is None:
+                print(f"deepforge run: timed out after {args.timeout:g} s", file=sys.stderr)
+                code = 1
+            elif exit_code != 0:
+                print(f"deepforge run: plant_node exited with {exit_code}:\n"
+                      f"{graph.processes['plant'].output()[-2000:]}", file=sys.stderr)
+                code = 1
         # The last messages reach the recorder (and the last measurements' corrections it).
         time.sleep(1.5 if args.measure_every else 0.5)
     except KeyboardInterrupt:

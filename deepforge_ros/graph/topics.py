@@ -89,9 +89,10 @@ GRAIN_CORRECTION = Topic("deepforge/grain_correction", "deepforge_msgs/msg/Grain
                          RESULTS, "the MPC's learned grain-size bias and planning margin")
 DIAGNOSTICS = Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", RELIABLE,
                     "inference and solve times, model id, fallbacks, stale inputs", publishers=0)
-# Absolute: one per domain, unless several presses share it (then each has <ns>/clock).
+# Absolute, one publisher: the plant in simulation, none on a real cell (several presses in one
+# domain remap it to <ns>/clock, one each: launching.NodeGraph(private_clock=True)).
 CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", CLOCK_QOS,
-              "sim time of the press cell (plant node)", publishers=0)
+              "sim time of the press cell (plant node)")
 
 # What the soft sensor node publishes (the press waits for these publishers before a cycle).
 SOFT_SENSOR_OUTPUTS: tuple[Topic, ...] = (SURFACE_TEMPERATURE, FIELDS, GRAIN_SIZE_IMAGE)

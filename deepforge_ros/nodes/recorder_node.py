@@ -16,7 +16,9 @@ starts the press once the soft sensor's and the controller's topics are matched:
 published before its match would reach the bag late, from the publisher's history, with a
 later log time). A topic matched to more publishers than the contract has
 (``graph.topics.Topic.publishers``) is a WARN on the log and on ``/diagnostics``, naming the
-topic: another participant publishes on it (a second soft sensor, a forger).
+topic: another participant publishes on it (a second soft sensor, a forger). The middleware's
+matched events count a publisher that came and went between two polls too; lines and warnings
+are rate-limited per topic (``graph.publishers``).
 
 A full disk (ENOSPC, EDQUOT) or an I/O error stops the recording, not the node: the writer
 seals the bag with a summary and ``metadata.yaml`` that count only what is on disk, marked
@@ -28,13 +30,16 @@ graph is not disturbed.
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 
 from deepforge_ros.graph import topics
+from deepforge_ros.graph.publishers import PublisherWatch
 from deepforge_ros.graph.topics import QosSpec
 from deepforge_ros.io.bag import (
     COMPRESSIONS,
@@ -146,15 +151,18 @@ class RecorderNode(DeepForgeNode):
         except (BagError, OSError) as error:
             raise ParameterError(f"output_dir: {error}") from None
         self._recording: list[tuple[str, Any, int]] = []  # (topic, subscription, publishers)
-        self.matched: dict[str, int] = {}  # publishers each subscription was last matched to
+        self.watch = PublisherWatch({self.resolve_topic_name(name): publishers
+                                     for name, _, _, publishers in recorded})
+        self._event_counts: dict[str, int] = {}  # matched publishers at the last event
         try:
             for name, type_name, qos, publishers in recorded:
                 resolved = self.resolve_topic_name(name)
                 self.bag.add_topic(resolved, type_name, qos)
+                events = SubscriptionEventCallbacks(matched=self._matched_event(resolved))
                 self._recording.append((resolved, self.create_subscription(
                     classes[type_name], name, self._callback(resolved),
-                    qos_profile(receive_qos(qos, type_name)), raw=True), publishers))
-                self.matched[resolved] = 0
+                    qos_profile(receive_qos(qos, type_name)), raw=True,
+                    event_callbacks=events), publishers))
         except MessageDefinitionError as error:
             self.bag.close()
             raise ParameterError(str(error)) from None
@@ -197,28 +205,32 @@ class RecorderNode(DeepForgeNode):
             self._stopped(error)
 
     def count_publishers_matched(self) -> None:
-        """Say when a subscription's matched publishers change; warn above the contract's."""
-        for topic, subscription, expected in self._recording:
-            count = int(subscription.get_publisher_count())
-            if count == self.matched[topic]:
-                continue
-            self.matched[topic] = count
-            print(topics.recorder_matched_line(topic, count), flush=True)
-            if expected and count > expected:
-                self.get_logger().warning(self.excess_publishers(topic, count, expected))
-                self.on_diagnostics()
+        """Poll the publishers each subscription is matched to (``PublisherWatch``)."""
+        now = time.monotonic()
+        for topic, subscription, _ in self._recording:
+            self.watch.observe(topic, int(subscription.get_publisher_count()), now=now)
+        self._say(now)
 
-    def surplus(self) -> list[str]:
-        """The topics matched to more publishers than the contract has, with their counts."""
-        return [self.excess_publishers(topic, self.matched[topic], expected)
-                for topic, _, expected in self._recording
-                if expected and self.matched[topic] > expected]
+    def _matched_event(self, topic: str) -> Callable[[Any], None]:
+        def on_matched(info: Any) -> None:  # QoSSubscriptionMatchedInfo
+            # distinct publishers since the last event: those matched before it, plus every
+            # new match (one that joined and left since counts too)
+            before = self._event_counts.get(topic, 0)
+            self._event_counts[topic] = int(info.current_count)
+            now = time.monotonic()
+            self.watch.observe(topic, int(info.current_count),
+                               before + int(info.total_count_change), now)
+            self._say(now)
+        return on_matched
 
-    @staticmethod
-    def excess_publishers(topic: str, count: int, expected: int) -> str:
-        """One line: a topic with more publishers than the contract has."""
-        return (f"{topic} has {count} publishers, the contract {expected}: another "
-                "participant publishes on it")
+    def _say(self, now: float) -> None:
+        lines, warnings = self.watch.drain(now)
+        for line in lines:
+            print(line, flush=True)
+        for text in warnings:
+            self.get_logger().warning(text)
+        if warnings:
+            self.on_diagnostics()
 
     def _flush_if_due(self) -> None:
         if self._failure is not None:
@@ -254,7 +266,7 @@ class RecorderNode(DeepForgeNode):
         for name, (count, size) in counts.items():
             values[f"messages {name}"] = count
             values[f"bytes {name}"] = size
-        for name, publishers in self.matched.items():
+        for name, publishers in self.watch.counts().items():
             values[f"publishers {name}"] = publishers
         return values
 
@@ -270,7 +282,7 @@ class RecorderNode(DeepForgeNode):
             return
         level = OK if self.bag.message_count else WARN
         text = "recording" if self.bag.message_count else "recording, nothing received yet"
-        surplus = self.surplus()
+        surplus = self.watch.recent_surplus(time.monotonic())
         if surplus:
             level, text = WARN, f"{text}; {'; '.join(surplus)}"
         self.diagnose(level, text, self.status_values(), "bag")

@@ -10,6 +10,9 @@
   durability, depth, expected count, type]}); prints "ready", then, once every expected count is
   reached (or after a timeout), one JSON line per message received (topic, sha256, size,
   receive time ns, and the time a Clock carries), and exits 0 only if every count was reached.
+`flash NAMESPACE TOPIC TIMES`: TIMES publishers on TOPIC, one after the other, each living
+  only until a subscriber matched it and it published one message (a forger that comes and
+  goes between two polls); prints "flashed" and exits.
 Every process gives up after a timeout so that a broken graph fails a test instead of hanging.
 """
 
@@ -151,6 +154,36 @@ def publish(namespace: str, count: int) -> int:
     return 0
 
 
+def flash(namespace: str, name: str, times: int) -> int:
+    from deepforge_ros.graph import topics
+    from deepforge_ros.io.msg_types import message_class
+    from deepforge_ros.nodes.common import qos_profile
+
+    topic = topics.topic_by_name(name)
+    node = rclpy_node("test_flash_publisher", namespace)
+    for index in range(times):
+        publisher = node.create_publisher(message_class(topic.type), topic.name,
+                                          qos_profile(topic.qos))
+        deadline = time.monotonic() + TIMEOUT_S
+        while publisher.get_subscription_count() == 0:
+            if time.monotonic() > deadline:
+                print("no subscriber matched", file=sys.stderr)
+                return 1
+            time.sleep(0.001)
+        publisher.publish(sample_cdr(topic.type, index))
+        node.destroy_publisher(publisher)
+        time.sleep(0.3)
+    print("flashed", flush=True)
+    node.destroy_node()
+    return 0
+
+
+def rclpy_node(name: str, namespace: str) -> Any:
+    import rclpy
+
+    return rclpy.create_node(name, namespace=namespace or "/")
+
+
 def write(directory: str, flush_period_s: float) -> int:
     from deepforge_ros.graph import topics
     from deepforge_ros.io.bag import BagWriter
@@ -220,6 +253,8 @@ def main() -> int:
             return publish(sys.argv[2], int(sys.argv[3]))
         if role == "listen":
             return listen(sys.argv[2])
+        if role == "flash":
+            return flash(sys.argv[2], sys.argv[3], int(sys.argv[4]))
         raise SystemExit(f"unknown role {role}")
     finally:
         rclpy.try_shutdown()
