@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 6996961984
+    nanoseconds: 16999947916
   starting_time:
-    nanoseconds_since_epoch: 1797916200216957050
-  message_count: 61
+    nanoseconds_since_epoch: 1797945325683354090
+  message_count: 85
   topics_with_message_count:
     - topic_metadata:
         name: /press1/ir_camera/image
@@ -184,6 +184,50 @@ rosbag2_bagfile_information:
         type_description_hash: RIHS01_72514a14126ab9f8a9abec974c78e5610a367b59db5da355ff1fb982d5bad4b8
       message_count: 4
     - topic_metadata:
+        name: /press1/quality/part_measurements
+        type: deepforge_msgs/msg/PartMeasurement
+        serialization_format: cdr
+        offered_qos_profiles:
+          - history: keep_last
+            depth: 50
+            reliability: reliable
+            durability: transient_local
+            deadline:
+              sec: 9223372036
+              nsec: 854775807
+            lifespan:
+              sec: 9223372036
+              nsec: 854775807
+            liveliness: automatic
+            liveliness_lease_duration:
+              sec: 9223372036
+              nsec: 854775807
+            avoid_ros_namespace_conventions: false
+        type_description_hash: RIHS01_8b527e108a2321a9f907841707fee53a8f8adcaeb9c733703cf6d7bee0438e60
+      message_count: 1
+    - topic_metadata:
+        name: /press1/deepforge/grain_correction
+        type: deepforge_msgs/msg/GrainCorrection
+        serialization_format: cdr
+        offered_qos_profiles:
+          - history: keep_last
+            depth: 10
+            reliability: reliable
+            durability: transient_local
+            deadline:
+              sec: 9223372036
+              nsec: 854775807
+            lifespan:
+              sec: 9223372036
+              nsec: 854775807
+            liveliness: automatic
+            liveliness_lease_duration:
+              sec: 9223372036
+              nsec: 854775807
+            avoid_ros_namespace_conventions: false
+        type_description_hash: RIHS01_bd1f1a309157ff82b7c739d245e0f4f7640b54261368745dc2fc2c4cc50818d4
+      message_count: 3
+    - topic_metadata:
         name: /diagnostics
         type: diagnostic_msgs/msg/DiagnosticArray
         serialization_format: cdr
@@ -204,7 +248,7 @@ rosbag2_bagfile_information:
               nsec: 854775807
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-      message_count: 20
+      message_count: 40
     - topic_metadata:
         name: /clock
         type: rosgraph_msgs/msg/Clock
@@ -230,15 +274,15 @@ rosbag2_bagfile_information:
   compression_format: ""
   compression_mode: ""
   relative_file_paths:
-    - 20261222T050958Z-20e3_0.mcap
+    - 20261222T131523Z-c0c5_0.mcap
   files:
-    - path: 20261222T050958Z-20e3_0.mcap
+    - path: 20261222T131523Z-c0c5_0.mcap
       starting_time:
-        nanoseconds_since_epoch: 1797916200216957050
+        nanoseconds_since_epoch: 1797945325683354090
       duration:
-        nanoseconds: 6996961984
-      message_count: 61
+        nanoseconds: 16999947916
+      message_count: 85
   custom_data:
     deepforge_ros/namespace: /press1
-    deepforge_ros/run_id: 20261222T050958Z-20e3
+    deepforge_ros/run_id: 20261222T131523Z-c0c5
   ros_distro: jazzy
