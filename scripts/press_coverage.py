@@ -75,12 +75,17 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     left.set_xlim(0, 1.02)
     left.set_xlabel(f"share of estimates (parts x y1..y3) whose largest true grain size in A "
                     f"is below the bound (dashed: {LEVEL:g})", fontsize=8)
-    left.set_title(f"{LEVEL:g} bound of the largest grain size in A: coverage "
+    left.set_title(f"{LEVEL:g} bound of the largest grain size in A: coverage\n"
                    f"({rows[0]['cycles']} parts per press)", fontsize=9)
     right.barh(y, [r["alarm_cycle_rate"] for r in rows], color=colors)
+    for i, r in enumerate(rows):  # the parts behind each share
+        flagged = round(r["alarm_cycle_rate"] * r["cycles"])
+        right.text(r["alarm_cycle_rate"] + 0.01, i, f"{flagged} / {r['cycles']} parts",
+                   va="center", fontsize=7)
     right.set_xlim(0, 1.02)
     right.set_xlabel("share of parts flagged by the checks of s1 and s2", fontsize=8)
-    right.set_title("mismatch alarm (blue: false alarms, red: detections)", fontsize=9)
+    right.set_title("mismatch alarm: parts flagged\n(on a press inside the training ranges "
+                    "every flag is a false alarm)", fontsize=9)
     left.set_yticks(y, names, fontsize=8)
     left.invert_yaxis()
     for ax in (left, right):
@@ -101,7 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default=None, help="default: the shipped model")
     parser.add_argument("--data", default=str(ROOT / "data" / "variants"),
                         help="directory with one <press>.npz per press")
+    parser.add_argument("--replot", action="store_true",
+                        help=f"only redraw the figure from {OUTPUT.relative_to(ROOT)}")
     args = parser.parse_args(argv)
+    if args.replot:
+        plot(json.loads(OUTPUT.read_text())["presses"], FIGURE)
+        print(FIGURE)
+        return 0
     rows = press_rows(args.checkpoint, Path(args.data))
     if not rows:
         print("press_coverage: no press datasets found", file=sys.stderr)

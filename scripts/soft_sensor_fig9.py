@@ -28,7 +28,7 @@ DATASET_CYCLES, DATASET_SEED = 2000, 20261213  # README: deepforge dataset --cyc
 
 def main(argv: list[str] | None = None) -> int:
     from deepforge_ros import layout
-    from deepforge_ros.model.evaluate import plot_cases
+    from deepforge_ros.model.evaluate import case_names, plot_cases
     from deepforge_ros.model.inference import SoftSensor
     from sim_plant.dataset import sample_strategies
     from sim_plant.process import Plant
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{name} {e:.3g}" for name, e in zip(layout.CHANNELS, error, strict=True)))
     plot_cases(args.output, torch.from_numpy(np.array(preds)), torch.from_numpy(np.array(trues)),
                list(range(len(cases))), np.array([c["cycle"] for c in cases]),
-               np.array([c["k"] for c in cases]))
+               np.array([c["k"] for c in cases]), case_names(list(range(len(cases)))))
     print(f"wrote {args.output}")
     return 0
 

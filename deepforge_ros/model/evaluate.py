@@ -292,7 +292,7 @@ def evaluate(checkpoint: Checkpoint | Path | str, dataset: Dataset | Path | str,
                                                    tensors.samples.targets, ks, cycles)
     if plot is not None:
         cases = pick_cases(pred, true, ks, ranges)
-        plot_cases(plot, pred, true, cases, cycles, ks)
+        plot_cases(plot, pred, true, cases, cycles, ks, case_names(cases))
         report["plot"] = str(plot)
         report["plot_cases"] = [{"cycle": int(cycles[i]), "k": int(ks[i])} for i in cases]
     return report
@@ -310,13 +310,21 @@ def pick_cases(pred: torch.Tensor, true: torch.Tensor, ks: np.ndarray,
     return list(dict.fromkeys(cases))
 
 
+def case_names(cases: list[int]) -> list[str]:
+    """What ``pick_cases``'s cases are, for the figure's titles."""
+    if len(cases) == 1:
+        return ["the median and worst test sample"]
+    return ["the median test sample (mean error in % of range)", "the worst test sample"]
+
+
 def plot_cases(path: Path | str | None, pred: torch.Tensor, true: torch.Tensor,
-               cases: list[int], cycles: np.ndarray, ks: np.ndarray) -> Any:
+               cases: list[int], cycles: np.ndarray, ks: np.ndarray,
+               names: list[str] | None = None) -> Any:
     """Like the paper's Fig. 9: per case a row of predicted, true and |error| fields.
 
     Predicted and true share a colour scale per channel (the grain size the fixed scale of
     ``deepforge_ros.grain_map``, with the limit, field A and violating nodes); saved to
-    ``path`` when given.
+    ``path`` when given. ``names``: what each case is (``case_names``), in its block's title.
 
     Returns:
         The ``matplotlib.figure.Figure``.
@@ -331,8 +339,8 @@ def plot_cases(path: Path | str | None, pred: torch.Tensor, true: torch.Tensor,
     fig = Figure(figsize=(20, 2.9 * n_rows + 0.5))
     axes = fig.subplots(n_rows, layout.N_CHANNELS, squeeze=False)
     for i, sample in enumerate(cases):
-        label = (f"cycle {int(cycles[sample])}, after stroke {int(ks[sample])}'s wait "
-                 "(rows: predicted, true, |error|)")
+        label = (f"{names[i] + ': ' if names else ''}cycle {int(cycles[sample])}, after "
+                 f"stroke {int(ks[sample])}'s wait (rows: predicted, true, |error|)")
         error = (pred[sample] - true[sample]).abs().numpy()
         for j, (kind, state) in enumerate((("predicted", pred[sample].numpy()),
                                            ("true (FE plant)", true[sample].numpy()),
