@@ -41,12 +41,31 @@ class Check:
     fix: str = ""
 
 
-def check_python() -> Check:
-    """The interpreter is Python 3.11, the version the ROS 2 Jazzy wheels are built for."""
-    version = ".".join(map(str, sys.version_info[:3]))
-    if sys.version_info[:2] != (3, 11):
-        return Check("python", FAIL, f"Python {version}", "ROS 2 Jazzy wheels need Python 3.11")
-    return Check("python", OK, f"Python {version} at {sys.executable}")
+def check_python(version_info: tuple[int, ...] | None = None,
+                 rclpy_file: str | None = None) -> Check:
+    """The interpreter fits the ROS 2 it runs with.
+
+    Python 3.11 for the ROS 2 Jazzy wheels from PyPI (cp311); with a system Jazzy install
+    (rclpy from outside this environment, e.g. /opt/ros/jazzy), that install's own Python
+    (3.12 on Ubuntu 24.04), which is whatever imports its rclpy. The arguments stand in for
+    ``sys.version_info`` and the file rclpy imports from (tests).
+    """
+    info = tuple(version_info or sys.version_info)
+    version = ".".join(map(str, info[:3]))
+    if info[:2] == (3, 11):
+        return Check("python", OK, f"Python {version} at {sys.executable}")
+    if rclpy_file is None:
+        try:
+            import rclpy
+        except ImportError:
+            rclpy_file = ""
+        else:
+            rclpy_file = str(getattr(rclpy, "__file__", "") or "")
+    if rclpy_file and not rclpy_file.startswith(sys.prefix):
+        return Check("python", OK, f"Python {version} at {sys.executable}, with the system "
+                     f"ROS 2's rclpy ({rclpy_file})")
+    return Check("python", FAIL, f"Python {version}", "the ROS 2 Jazzy wheels from PyPI need "
+                 "Python 3.11 (a system Jazzy install brings its own: source it first)")
 
 
 def check_rclpy() -> Check:

@@ -30,15 +30,28 @@ else
 fi
 
 PYTHON=${PYTHON:-}
-if [[ -z "$PYTHON" ]]; then
-  for candidate in python3.11 python3; do
-    if command -v "$candidate" >/dev/null 2>&1; then PYTHON=$candidate; break; fi
-  done
-fi
-if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
-  echo "[setup] error: Python 3.11 is required (ROS 2 Jazzy wheels are cp311); found" \
-       "$("$PYTHON" --version 2>&1). Set PYTHON=/path/to/python3.11." >&2
-  exit 1
+if [[ $MODE == system ]]; then
+  # The interpreter the sourced ROS 2 was built for (python3.12 on Ubuntu 24.04): its rclpy is a
+  # C extension of that version, so the venv must use the same one.
+  PYTHON=${PYTHON:-python3}
+  if ! "$PYTHON" -c 'import rclpy' 2>/dev/null; then
+    echo "[setup] error: $PYTHON ($("$PYTHON" --version 2>&1)) cannot import the sourced ROS 2" \
+         "Jazzy's rclpy. Set PYTHON to the interpreter ROS 2 uses (python3.12 on Ubuntu" \
+         "24.04)." >&2
+    exit 1
+  fi
+else
+  if [[ -z "$PYTHON" ]]; then
+    for candidate in python3.11 python3; do
+      if command -v "$candidate" >/dev/null 2>&1; then PYTHON=$candidate; break; fi
+    done
+  fi
+  if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null; then
+    echo "[setup] error: Python 3.11 is required (the ROS 2 Jazzy wheels on PyPI are cp311);" \
+         "found $("$PYTHON" --version 2>&1). Set PYTHON=/path/to/python3.11, or source a" \
+         "ROS 2 Jazzy install (which brings its own Python) before make setup." >&2
+    exit 1
+  fi
 fi
 
 hash_of() { cat "$@" 2>/dev/null | sha256sum | cut -d' ' -f1; }
