@@ -54,6 +54,19 @@ def verifier_for(*signers: auth.MeasurementSigner) -> auth.MeasurementVerifier:
     return auth.MeasurementVerifier({s.key_id: s._key.public_key() for s in signers})
 
 
+def signed_keeper(lab: auth.MeasurementSigner, path: Path) -> CorrectionKeeper:
+    """A keeper at risk 0.1 that applies only what ``lab`` signed."""
+    keeper, _ = CorrectionKeeper.open(path, "press1", SPEC, 0.1, 2.0, verifier_for(lab))
+    return keeper
+
+
+def forged_and_predicted(keeper: CorrectionKeeper, part: str, grain: np.ndarray) -> None:
+    """The part's WAIT_END events and the soft sensor's y3 of it."""
+    for event in wait_ends(part):
+        keeper.on_event(event)
+    keeper.on_fields(fields_of(part, 3, grain))
+
+
 def measurement() -> Measurement:
     rows, cols = all_nodes(SPEC)
     return Measurement("press1-20261222T090000-000007", rows[:4], cols[:4],
@@ -196,17 +209,12 @@ def test_a_measurement_compared_with_a_forged_prediction_is_undone_when_the_genu
     grain = predicted_grain()
     keepers = []
     for name in ("attacked", "reference"):
-        keeper, _ = CorrectionKeeper.open(tmp_path / f"{name}.json", "press1", SPEC, 0.1, 2.0,
-                                          verifier_for(lab))
-        for event in wait_ends("wp-0"):  # one honest part learned from first
-            keeper.on_event(event)
-        keeper.on_fields(fields_of("wp-0", 3, grain))
+        keeper = signed_keeper(lab, tmp_path / f"{name}.json")
+        forged_and_predicted(keeper, "wp-0", grain)  # one honest part learned from first
         assert keeper.on_measurement(lab.sign(lab_measurement("wp-0", grain, bias=1.0))).changed
         keepers.append(keeper)
     keeper, honest = keepers
-    for event in wait_ends("wp-1"):  # the reference: wp-1 forged and predicted, not measured
-        honest.on_event(event)
-    honest.on_fields(fields_of("wp-1", 3, grain))
+    forged_and_predicted(honest, "wp-1", grain)  # the reference: predicted, not measured
     reference = json.loads(json.dumps(honest.correction.to_json()))
     forged, signed = grain + 6.0, lab.sign(lab_measurement("wp-1", grain, bias=0.5))
     if held:  # the lab is faster than the soft sensor; the forger answers WAIT_END 3 first
@@ -237,13 +245,10 @@ def test_a_measurement_compared_with_a_forged_prediction_is_undone_when_the_genu
 
 
 def test_an_update_later_parts_built_on_is_not_undone_but_said(lab, tmp_path: Path) -> None:
-    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
-                                      verifier_for(lab))
+    keeper = signed_keeper(lab, tmp_path / "c.json")
     grain = predicted_grain()
     for part in ("wp-1", "wp-2"):
-        for event in wait_ends(part):
-            keeper.on_event(event)
-        keeper.on_fields(fields_of(part, 3, grain))
+        forged_and_predicted(keeper, part, grain)
     assert keeper.on_measurement(lab.sign(lab_measurement("wp-1", grain, bias=1.0))).changed
     assert keeper.on_measurement(lab.sign(lab_measurement("wp-2", grain, bias=1.0))).changed
     state = keeper.correction.to_json()
@@ -258,12 +263,9 @@ def test_a_conflict_pushed_out_by_junk_conflicts_still_refuses_its_signed_measur
     forged y3 and WAIT_END 3 make the part look new. The genuine signed measurement that was
     refused for the conflict stays refused when it is replayed (only the lab's verified
     measurements fill that list, which the forger cannot)."""
-    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
-                                      verifier_for(lab))
+    keeper = signed_keeper(lab, tmp_path / "c.json")
     grain = predicted_grain()
-    for event in wait_ends("wp-1"):
-        keeper.on_event(event)
-    keeper.on_fields(fields_of("wp-1", 3, grain))
+    forged_and_predicted(keeper, "wp-1", grain)
     keeper.on_fields(fields_of("wp-1", 3, grain + 1.0))  # the conflict
     signed = lab.sign(lab_measurement("wp-1", grain, bias=0.0))
     assert not keeper.on_measurement(signed).changed
@@ -281,8 +283,7 @@ def test_a_conflict_pushed_out_by_junk_conflicts_still_refuses_its_signed_measur
 
 def test_fields_and_events_with_huge_ids_are_ignored_in_one_short_line(
         lab, tmp_path: Path) -> None:
-    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
-                                      verifier_for(lab))
+    keeper = signed_keeper(lab, tmp_path / "c.json")
     grain = predicted_grain()
     huge = "w" * 200_000
     for event in wait_ends(huge):
@@ -298,12 +299,9 @@ def test_fields_and_events_with_huge_ids_are_ignored_in_one_short_line(
 
 
 def test_a_part_is_learned_from_once_and_ids_are_bounded(lab, tmp_path: Path) -> None:
-    keeper, _ = CorrectionKeeper.open(tmp_path / "c.json", "press1", SPEC, 0.1, 2.0,
-                                      verifier_for(lab))
+    keeper = signed_keeper(lab, tmp_path / "c.json")
     grain = predicted_grain()
-    for event in wait_ends("wp-1"):
-        keeper.on_event(event)
-    keeper.on_fields(fields_of("wp-1", 3, grain))
+    forged_and_predicted(keeper, "wp-1", grain)
     signed = lab.sign(lab_measurement("wp-1", grain, bias=2.0))
     assert keeper.on_measurement(signed).changed
     # The prediction is spent: the y3 delivered again changes nothing, and a republished one
