@@ -354,6 +354,15 @@ class MeasurementVerifier:
     def __init__(self, keys: PublicKeys) -> None:
         self.keys = dict(keys)
 
+    @classmethod
+    def of(cls, keys: PublicKeys | None) -> MeasurementVerifier | None:
+        """A verifier of ``keys``, or None when there are none.
+
+        None: unsigned measurements are applied, as by a controller without
+        ``measurement_public_keys``.
+        """
+        return cls(keys) if keys else None
+
     def verify(self, measurement: Measurement) -> str | None:
         """Why ``measurement`` must be refused as not authentic (None: accept it)."""
         return _signature_problem(self.keys, "measurement", measurement.key_id,

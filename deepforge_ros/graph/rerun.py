@@ -114,7 +114,7 @@ def rerun(messages: Iterable[tuple[str, str, Any, int]], predictor: Predictor,
             fixed = s.mpc.spec.grain_size_limit_um - s.mpc.limit_um
             keeper = CorrectionKeeper(GrainCorrection(press_id_of(namespace)), None, s.mpc.spec,
                                       s.mpc.risk, fixed,
-                                      MeasurementVerifier(lab_keys) if lab_keys else None)
+                                      MeasurementVerifier.of(lab_keys))
             presses[namespace] = _Press(
                 Estimator(predictor, s.extraction),
                 Decider(WaitTimeMPC(predictor, s.mpc, correction=keeper.correction),

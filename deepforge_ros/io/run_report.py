@@ -169,7 +169,7 @@ def read_run(messages: Iterable[tuple[str, str, bytes, int]],
             counts, as the controller applies only the first.
     """
     decode_message = decoder or MessageDecoder()
-    verifier = MeasurementVerifier(lab_keys) if lab_keys else None
+    verifier = MeasurementVerifier.of(lab_keys)
     presses: dict[str, PressReport] = {}
     spec = load_spec()
     for topic_name, type_name, cdr, log_ns in messages:

@@ -134,8 +134,7 @@ class MPCNode(DeepForgeNode):
             "measurement_public_keys"))), allow_private=False)
         self.keeper, note = CorrectionKeeper.open(path, self.press_id, self.spec,
                                                   settings.risk, self._fixed_margin(settings),
-                                                  auth.MeasurementVerifier(labs) if labs
-                                                  else None)
+                                                  auth.MeasurementVerifier.of(labs))
         if note:
             self.get_logger().warning(note)
         self.decider = Decider(WaitTimeMPC(self.sensor, settings,
