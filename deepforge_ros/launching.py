@@ -7,7 +7,8 @@ machine without the launch packages, driven by the same parameter file as
 Every node is started as ``<prefix>/lib/deepforge_ros/<name>_node --ros-args -r __ns:=/<ns>
 --params-file config/deepforge.yaml --params-file <run overrides>``, with its output in a log
 file, on an isolated domain. Stopping sends SIGINT (the ROS shutdown path), then SIGTERM, then
-SIGKILL, so no process outlives the graph.
+SIGKILL, so no process outlives the graph; a launcher that dies without stopping them (killed)
+takes them with it (SIGTERM on the parent's death, Linux).
 
 A ``wrapper`` prefixes every command line, e.g. ``["ip", "netns", "exec", "cell"]`` to run the
 nodes of one host in a network namespace (tests/test_two_hosts.py). The wrapper must ``exec``
@@ -17,6 +18,8 @@ node's own.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
 import signal
 import subprocess
@@ -46,6 +49,22 @@ def executable(name: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"{path} missing: rebuild with `make setup`")
     return path
+
+
+# Linux prctl(PR_SET_PDEATHSIG, SIGTERM): a node gets SIGTERM when the process that started it
+# dies, however it dies (a test run or `deepforge run` killed by SIGKILL or a CI timeout). Each
+# node runs in a session of its own (so a Ctrl-C reaches only the launcher), so nothing else
+# would stop it, and it would go on using the domain the launcher's lock no longer holds.
+_PR_SET_PDEATHSIG = 1
+_PRCTL: Any = None
+with contextlib.suppress(AttributeError, OSError):  # not Linux: only stop() stops the nodes
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the launcher dies (no allocation, no import)."""
+    if _PRCTL is not None:
+        _PRCTL(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
 
 
 def write_overrides(path: Path, overrides: dict[str, dict[str, Any]]) -> Path:
@@ -129,7 +148,8 @@ class NodeGraph:
             log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
             env = self.env | {"PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0"}
             popen = subprocess.Popen(self.command(node), stdout=log, stderr=subprocess.STDOUT,
-                                     env=env, start_new_session=True)
+                                     env=env, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
             self.processes[node] = NodeProcess(node, popen, log_path, log)
 
     def wait(self, node: str, timeout: float) -> int | None:
