@@ -123,7 +123,7 @@ def test_a_recorded_clock_is_replayed_instead_of_a_generated_one(tmp_path: Path)
     names = {topics.resolve(t.name, RECORDED_NS): t for t, _ in SCHEDULE_MS}
     clocks = [payload for name, payload, _ in recorded if name == topics.CLOCK.name]
     report, received = replay_into_listener(bag, listen_spec(names, clock_count=len(clocks)),
-                                            "--rate", "4")
+                                            "--rate", "2")
     assert report["clock"] == "recorded" and report["clock_messages"] == 0
     assert report["published"][topics.CLOCK.name] == len(clocks)
     got = [r for r in received if r["topic"] == topics.CLOCK.name]

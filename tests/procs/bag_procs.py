@@ -144,7 +144,9 @@ def publish(namespace: str, count: int) -> int:
             publishers[topic.name].publish(data)  # raw bytes: exactly what we print
             print(json.dumps({"topic": topic.name, "index": index, "sha256": digest(data),
                               "size": len(data)}), flush=True)
-            time.sleep(0.01)  # best-effort topics: give the subscriber time to take each one
+            # best-effort topics: give the subscriber time to take each one (a 307 kB image
+            # more: its shared-memory buffer must be free again before the next)
+            time.sleep(0.05 if topic.type == "sensor_msgs/msg/Image" else 0.01)
     print("published", flush=True)
     # Stay (so reliable data can still be repaired) until the test closes our stdin.
     while time.monotonic() < deadline + TIMEOUT_S:
