@@ -185,25 +185,16 @@ class NodeGraph:
         wanted = {topics.resolve(name, self.namespace) for name in names}
         deadline = time.monotonic() + timeout
         while True:
-            output = self.processes[recorder].output()
-            missing = sorted(t for t in wanted if self._matched(output, t) < 1)
+            matched: dict[str, int] = {}  # the count each topic's latest line says
+            for line in self.processes[recorder].output().splitlines():
+                parsed = topics.parse_recorder_matched_line(line)
+                if parsed is not None:
+                    matched[parsed[0]] = parsed[1]
+            missing = sorted(t for t in wanted if matched.get(t, 0) < 1)
             exited = any(not p.running() for p in self.processes.values())
             if not missing or exited or time.monotonic() >= deadline:
                 return missing
             time.sleep(0.05)
-
-    @staticmethod
-    def _matched(output: str, topic: str) -> int:
-        """The publishers the recorder last said ``topic`` is matched to (0: never said)."""
-        from deepforge_ros.graph import topics
-
-        prefix, _, suffix = topics.recorder_matched_line(topic, 0).partition(" 0 ")
-        count = 0
-        for line in output.splitlines():
-            if line.startswith(prefix + " ") and line.endswith(" " + suffix):
-                number = line[len(prefix) + 1:-len(suffix) - 1]
-                count = int(number) if number.isdigit() else count
-        return count
 
     def signal(self, node: str, sig: int) -> None:
         """Send ``sig`` to a node's process, if it is still running."""

@@ -365,7 +365,6 @@ class StrokeSolver:
         if self.settings.volumetric not in ("mean", "centroid"):
             raise ValueError("settings.volumetric must be 'mean' or 'centroid'")
         mesh = self.mesh
-        self._flow_law: FlowStressFn | None = self.flow_stress_mpa
         self._m = float(self.material.friction_factor if self.friction_factor is None
                         else self.friction_factor)
         if not 0.0 <= self._m <= 1.0:
@@ -473,7 +472,7 @@ class StrokeSolver:
     def _flow_at(self, strain: FloatArray, temp_k: FloatArray, grain: FloatArray
                  ) -> Callable[[FloatArray], FloatArray]:
         """The flow law at this increment's material state, as a function of the rate only."""
-        law = self._flow_law
+        law = self.flow_stress_mpa
         if law is None:
             return self.material.flow.at_state(strain, temp_k, grain)
         return lambda rate: law(strain, rate, temp_k, grain)

@@ -73,7 +73,6 @@ from deepforge_ros.nodes.common import (
     WARN,
     DeepForgeNode,
     Param,
-    bounded,
     one_of,
     publisher_names,
     qos_profile,
@@ -289,13 +288,9 @@ class PlantNode(DeepForgeNode):
             self.counts["rejected"] += 1
             self.counts["unauthenticated"] += forged
             self.last_rejection = reason
-            text = (f"command rejected: {reason} (for {command.workpiece_id[:80]!r} wait "
-                    f"{command.stroke_index})")
-            if forged:
-                self.get_logger().error(text)
-            else:
-                self.get_logger().warning(text)
-            self.diagnose(ERROR if forged else WARN, text, self._values(), "commands")
+            self.report(ERROR if forged else WARN,
+                        f"command rejected: {reason} (for {command.workpiece_id[:80]!r} wait "
+                        f"{command.stroke_index})", self._values(), "commands")
 
     # ------------------------------------------------------------------ ports of the cycle
     def clock(self, stamp_ns: int) -> None:
@@ -433,9 +428,8 @@ class PlantNode(DeepForgeNode):
     def no_command(self, workpiece: str, k: int, wait_s: float, detail: str) -> None:
         """Wait k ran without a command for it: count it and warn."""
         self.counts["waits_without_command"] += 1
-        text = bounded(f"{workpiece} wait {k} ran {wait_s:g} s {detail}")
-        self.get_logger().warning(text)
-        self.diagnose(WARN, text, self._values(), "commands")
+        self.report(WARN, f"{workpiece} wait {k} ran {wait_s:g} s {detail}", self._values(),
+                    "commands")
 
     def diagnose(self, level: int | bytes, message: str, values: dict[str, Any] | None = None,
                  what: str = "") -> None:

@@ -4,7 +4,7 @@ their bounds (plain Python; the recorder's side across processes is in test_reco
 from __future__ import annotations
 
 from deepforge_ros.graph.publishers import PublisherWatch
-from deepforge_ros.graph.topics import recorder_matched_line
+from deepforge_ros.graph.topics import parse_recorder_matched_line, recorder_matched_line
 
 FIELDS = "/press1/deepforge/fields"
 DIAG = "/diagnostics"
@@ -51,3 +51,10 @@ def test_topics_any_number_may_publish_on_never_warn() -> None:
     lines, warnings = w.drain(0.0)
     assert lines == [recorder_matched_line(DIAG, 7)] and warnings == []
     assert w.recent_surplus(0.0) == []
+
+
+def test_the_recorders_line_reads_back_as_its_topic_and_count() -> None:
+    assert parse_recorder_matched_line(recorder_matched_line(FIELDS, 3)) == (FIELDS, 3)
+    for other in ("recording to /tmp/bag", "[INFO] [recorder]: recording 12 topics to x.mcap",
+                  f"recording {FIELDS} from two publisher(s)", ""):
+        assert parse_recorder_matched_line(other) is None

@@ -119,6 +119,15 @@ def recorder_matched_line(topic: str, publishers: int) -> str:
     return f"recording {topic} from {publishers} publisher(s)"
 
 
+def parse_recorder_matched_line(line: str) -> tuple[str, int] | None:
+    """(topic, publishers) of a ``recorder_matched_line``; None for any other line."""
+    words = line.split(" ")
+    if (len(words) == 5 and words[0] == "recording" and words[2] == "from"
+            and words[3].isdigit() and words[4] == "publisher(s)"):
+        return words[1], int(words[3])
+    return None
+
+
 def topic_by_name(name: str) -> Topic:
     """The contract entry of a topic name (relative or absolute)."""
     for topic in TOPICS:

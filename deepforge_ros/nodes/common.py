@@ -249,6 +249,21 @@ class DeepForgeNode(Node):
         return self.create_subscription(msg_type, name or topic.name, callback,
                                         qos_profile(topic.qos), raw=raw)
 
+    def report(self, level: int, text: str, values: dict[str, Any] | None = None,
+               what: str = "") -> str:
+        """Log ``text`` (an ERROR as an error, else a warning) and publish it on /diagnostics.
+
+        Both are cut to ``TEXT_MAX_CHARS`` (``diagnose`` cuts its own); returns the text as
+        logged.
+        """
+        logged = bounded(text)
+        if level == ERROR:
+            self.get_logger().error(logged)
+        else:
+            self.get_logger().warning(logged)
+        self.diagnose(level, text, values, what)
+        return logged
+
     def diagnose(self, level: int | bytes, message: str, values: dict[str, Any] | None = None,
                  what: str = "") -> None:
         """Publish one status on /diagnostics.

@@ -58,7 +58,6 @@ from deepforge_ros.nodes.common import (
     WARN,
     DeepForgeNode,
     Param,
-    bounded,
     one_of,
     run_node,
     usage,
@@ -280,8 +279,7 @@ class MPCNode(DeepForgeNode):
 
     def _warn(self, text: str, what: str = "input") -> None:
         self.counts["events_ignored"] += text.startswith("event ignored")
-        self.get_logger().warning(bounded(text))
-        self.diagnose(WARN, text, self._values(), what)
+        self.report(WARN, text, self._values(), what)
 
     def _values(self) -> dict[str, Any]:
         last = self.last

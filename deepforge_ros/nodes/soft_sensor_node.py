@@ -34,7 +34,6 @@ from deepforge_ros.nodes.common import (
     WARN,
     DeepForgeNode,
     Param,
-    bounded,
     run_node,
     usage,
 )
@@ -241,9 +240,7 @@ class SoftSensorNode(DeepForgeNode):
             self._problem(warning)
 
     def _problem(self, text: str) -> None:
-        self.last_problem = bounded(text)
-        self.get_logger().warning(self.last_problem)
-        self.diagnose(WARN, text, self._values(), "input")
+        self.last_problem = self.report(WARN, text, self._values(), "input")
 
     def _frame_rate_hz(self, now: float) -> float:
         while self.frame_walls and self.frame_walls[0] < now - RATE_WINDOW_S:
