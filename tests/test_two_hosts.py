@@ -28,6 +28,7 @@ from pathlib import Path
 import pytest
 
 from deepforge_ros.commands.run import bag_messages
+from deepforge_ros.graph import topics
 from deepforge_ros.io import run_report
 from deepforge_ros.isolation import isolated_env
 from deepforge_ros.launching import DEFAULT_PARAMS, NodeGraph
@@ -207,7 +208,14 @@ def test_the_loop_runs_over_udp_between_two_hosts_and_survives_a_cut_link(
     timeline: dict[str, float] = {}
     try:
         ctrl.start(["mpc", "soft_sensor"])
-        cell.start(["recorder", "plant"])
+        # As deepforge run does: the press starts once the cell's recorder is matched to the
+        # controller host's topics (one CI run had a recorder that matched the controller's
+        # command writer too late to hold part 1's first command).
+        cell.start(["recorder"])
+        assert not cell.wait_for_recording(
+            [t.name for t in (*topics.SOFT_SENSOR_OUTPUTS, *topics.MPC_OUTPUTS)], 90.0), \
+            cell.processes["recorder"].output()[-3000:]
+        cell.start(["plant"])
         # Mid-cycle: the controller has just answered wait 1 of the second part.
         answered = "-000002 wait 1:"
         assert ctrl.wait_for_output("mpc", answered, 90.0), ctrl.processes["mpc"].output()
